@@ -1,0 +1,141 @@
+"""Certified first-root location for gap functions of the form
+
+    g(σ) = c0 + c1 σ + c2 σ² − A cos(φ + σ),                         (*)
+
+which is what every contact condition of the free-mass drill reduces to
+(Eqs. (13), (20), (31) of the seed: "a parabola against a cosine").
+
+The root finder never evaluates (*) directly. It walks forward from a point
+where it knows g0 = g(σ) ≥ 0 and g1 = g'(σ), and every step h is a *lower bound
+on the distance to the first zero of g* taken from a function that bounds g from
+below on [σ, σ + h]:
+
+* global quadratic:  g(σ+t) ≥ g0 + g1 t − L t²/2,   L = 2|c2| + A ≥ |g''|;
+* envelope:          g(σ+t) ≥ Q(t) − A, Q the quadratic part of (*) at σ;
+* cubic at contact:  g(σ+t) ≥ t (g1 + g2 t/2 − A t²/6)       (g0 ≥ 0, g1 ≥ 0);
+* quartic at contact: g(σ+t) ≥ t² (g2/2 + g3 t/6 − A t²/24)   (g0, g1 ≥ 0, g2 ≥ 0),
+
+using |g'''|, |g''''| ≤ A. The step is the largest of these bounds, so (in exact
+arithmetic) an iterate can never pass a zero of g: the first root is never
+skipped, however the gap oscillates. Near a simple root the quadratic bound is a
+Newton step taken from below, so convergence there is quadratic; near a tangency
+(grazing) it degrades to linear, which the fixed budget reports.
+
+The point is then moved by the exact Taylor shift (no cancellation for small h):
+
+    g(σ+h)  = g0 + g1 h + c2 h² + A [cos φ (1 − cos h) + sin φ (sin h − h)]
+    g'(σ+h) = g1 + 2 c2 h + A [cos φ sin h − sin φ (1 − cos h)]
+
+with (cos φ, sin φ) carried along by rotation.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+__all__ = [
+    "first_positive_root", "safe_step", "contact_step", "taylor_shift", "shift_trig", "sin_minus_x",
+    "materialize",
+]
+
+
+def first_positive_root(e0, e1, e2):
+    """First t > 0 with e0 + e1 t + e2 t² = 0, given e0 ≥ 0; +inf if none.
+
+    Computed in the cancellation-free form (the one of the two quadratic-formula
+    variants that adds quantities of equal sign). Returns 0 when e0 = 0 and the
+    polynomial decreases at 0 (e1 < 0, or e1 = 0 and e2 < 0).
+    """
+    inf = jnp.asarray(jnp.inf, dtype=jnp.result_type(e0))
+    disc = e1 * e1 - 4.0 * e2 * e0
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    # e2 < 0: one positive root (e0 > 0), stable form depending on sign(e1).
+    r_neg = jnp.where(e1 >= 0, (e1 + sq) / jnp.where(e2 < 0, -2.0 * e2, 1.0),
+                      2.0 * e0 / jnp.where(sq - e1 > 0, sq - e1, 1.0))
+    r_neg = jnp.where((e1 < 0) & (sq - e1 <= 0), 0.0, r_neg)
+    # e2 > 0: real positive roots only if e1 < 0 and disc ≥ 0; the smaller one.
+    r_pos = jnp.where((e1 < 0) & (disc >= 0), 2.0 * e0 / jnp.where(sq - e1 > 0, sq - e1, 1.0), inf)
+    # e2 = 0: linear.
+    r_lin = jnp.where(e1 < 0, e0 / jnp.where(e1 < 0, -e1, 1.0), inf)
+    r = jnp.where(e2 < 0, r_neg, jnp.where(e2 > 0, r_pos, r_lin))
+    return jnp.maximum(r, 0.0)
+
+
+def safe_step(g0, g1, c2, amp, cphi, sphi):
+    """Certified step from the global-quadratic and envelope bounds (see module doc).
+
+    No zero of g lies in (σ, σ + h) for the returned h (in exact arithmetic). The
+    result is 0 only at a contact that is closing (g0 = 0 and the gap decreases).
+    """
+    g0p = jnp.maximum(g0, 0.0)
+    lip = 2.0 * jnp.abs(c2) + amp
+    h_quad = first_positive_root(g0p, g1, -0.5 * lip)
+    e0 = g0 + amp * (cphi - 1.0)
+    e1 = g1 - amp * sphi
+    h_env = jnp.where(e0 > 0, first_positive_root(jnp.maximum(e0, 0.0), e1, c2), 0.0)
+    return jnp.maximum(h_quad, h_env)
+
+
+def contact_step(g0, g1, c2, amp, cphi, sphi, kappa_tol):
+    """`safe_step` plus the cubic and quartic bounds that leave a contact (g0 ≈ 0).
+
+    Used for the first step of a leg, where the gap starts at a (trivial) zero:
+    chatter (small g1 with small negative g2) and release states (g1 = g2 = 0,
+    g3 > 0; gk the k-th derivative) need them to take a nonzero step.
+    ``kappa_tol`` is the rounding level below which a negative g2 at a contact
+    with zero slope is taken as zero (release states: docs/contact_rules.md).
+    """
+    g2 = 2.0 * c2 + amp * cphi
+    g3 = -amp * sphi
+    h_cub = jnp.where(g1 > 0, first_positive_root(jnp.maximum(g1, 0.0), 0.5 * g2, -amp / 6.0), 0.0)
+    g2c = jnp.where((g2 < 0) & (g2 > -kappa_tol), 0.0, g2)
+    h_qua = jnp.where((g1 >= 0) & (g2c >= 0),
+                      first_positive_root(0.5 * jnp.maximum(g2c, 0.0), g3 / 6.0, -amp / 24.0), 0.0)
+    return jnp.maximum(safe_step(g0, g1, c2, amp, cphi, sphi), jnp.maximum(h_cub, h_qua))
+
+
+def sin_minus_x(h):
+    """sin(h) − h without cancellation (Taylor series for |h| < 0.25)."""
+    h2 = h * h
+    series = -h * h2 / 6.0 * (1.0 - h2 / 20.0 * (1.0 - h2 / 42.0 * (1.0 - h2 / 72.0 * (1.0 - h2 / 110.0))))
+    return jnp.where(jnp.abs(h) < 0.25, series, jnp.sin(h) - h)
+
+
+def shift_trig(h):
+    """(sin h, 1 − cos h, sin h − h), each without cancellation."""
+    s2 = jnp.sin(0.5 * h)
+    return jnp.sin(h), 2.0 * s2 * s2, sin_minus_x(h)
+
+
+def taylor_shift(g0, g1, c2, amp, cphi, sphi, h, trig=None):
+    """Move the point by h: returns (g(σ+h), g'(σ+h), cos(φ+h), sin(φ+h)).
+
+    ``trig`` may carry a precomputed `shift_trig(h)`.
+    """
+    sh, omc, smx = shift_trig(h) if trig is None else trig
+    g0n = g0 + h * (g1 + c2 * h) + amp * (cphi * omc + sphi * smx)
+    dsin = cphi * sh - sphi * omc  # sin(φ+h) − sin φ
+    g1n = g1 + 2.0 * c2 * h + amp * dsin
+    cn = cphi - (cphi * omc + sphi * sh)
+    sn = sphi + dsin
+    return g0n, g1n, cn, sn
+
+
+def materialize(fn, args, one):
+    """fn(*args), computed once into buffers.
+
+    XLA's CPU fusion recomputes an elementwise producer inside every consumer
+    fusion, and `lax.optimization_barrier` is expanded away before fusion on CPU.
+    A while loop whose trip count (``one``, a traced int equal to 1) is unknown to
+    the compiler keeps the result in its own buffers, so an expensive value that
+    feeds many loop-carried outputs (a step, its sines) is evaluated once.
+    """
+    zeros = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, *args))
+
+    def body(c):
+        i, a, _ = c
+        return i + 1, a, fn(*a)
+
+    return lax.while_loop(lambda c: c[0] < one, body, (jnp.zeros((), one.dtype), args, zeros))[2]

@@ -1,0 +1,570 @@
+"""The four-dimensional free-mass drill of the seed (Sec. 2) and its impact map.
+
+A free ball of mass m bounces between the plunger (tip of a piezoelectric
+oscillator of mass M = μm vibrating as ū = u0 cos Ωt about its centre x) above
+it and a fixed deflector (the drill stem) at height 0 below it. The map goes from
+one ball–plunger contact to the next; its state is z = (φ, x, ẋ⁺, ẏ⁺) with the
+phase φ = Ωt mod 2π replacing the impact time (the system is 2π/Ω-periodic).
+
+The exact rules for every contact case (multiple plunger impacts, deflector
+bounces, Zeno rest, the pinch, stack contact, chatter and sticking, grazing) are
+in ``docs/contact_rules.md``; the corrections of physics.md are cited as
+"physics.md (n)". All computations are dimensionless (time Ωt, lengths ℓ,
+velocities ℓΩ with ℓ = u0 + (g + |F_A/M|)/Ω²).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from ..events import contact_step, materialize, safe_step, shift_trig, taylor_shift
+
+__all__ = ["FreeMassDrill", "Status", "ImpactInfo", "impact_map", "pinch_outcome", "STICK_TIME"]
+
+TWO_PI = 2.0 * math.pi
+STICK_TIME = 1e-6  # T_c: chatter lasting at most this (in 1/Ω) is closed as sticking
+GRAZE_SPEED = 1e-9  # |relative velocity| (in ℓΩ) below which a contact counts as grazing
+PINCH_ITERS = 4096  # explicit sub-impacts of the pinch sequence (once per model)
+SQUEEZE_ITERS = 256  # explicit sub-impacts of a per-lane pinch (squeezed ball)
+SQUEEZE_HEIGHT = 1e-8  # ball height (in ℓ) below which a ball moving down is squeezed
+
+FLIGHT, REST, CARRY = 0, 1, 2
+_NONE, _PLUNGER, _PINCH, _CARRY_PINCH, _RELEASE, _SQUEEZE = 0, 1, 2, 3, 4, 5
+
+
+class Status(enum.IntEnum):
+    """Outcome of one map step (``info.status``)."""
+
+    OK = 0  #: ordinary ball–plunger impact (after any number of deflector impacts)
+    GRAZING = 1  #: plunger contact with relative speed ≤ 1e-9 ℓΩ (no momentum if not closing)
+    STICKING = 2  #: impact left the ball stuck to the plunger (chatter closed); next step carries
+    CARRIED = 3  #: the ball was carried by the plunger and released with zero relative velocity
+    PINCH = 4  #: plunger landed on the resting ball; the sub-impact sequence separated
+    LANDED = 5  #: pinch ended plastically; stack contact until release (output = release state)
+    STUCK = 6  #: stack never releases ((g + F_A/M) ≥ u0Ω²): absorbing state, flight time 0
+    BUDGET = 7  #: iteration budget exhausted: input state returned, retry with a larger budget
+    INVALID = 8  #: input violates the contact conditions or is not finite: returned unchanged
+
+
+def _check(name: str, value: float, ok: bool, allowed: str) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
+        raise ValueError(f"FreeMassDrill.{name} = {value!r} is invalid: allowed {allowed}")
+
+
+class FreeMassDrill(eqx.Module):
+    """Parameters of the free-mass drill in SI units (defaults: the seed's example).
+
+    Attributes:
+        u0: plunger vibration amplitude (m), ≥ 0.
+        frequency: excitation frequency f (Hz), Ω = 2πf, > 0.
+        mass_ratio: μ = M/m, oscillator mass over free-mass mass, > 0.
+        alpha1: restitution coefficient ball–plunger (Eq. 21), in [0, 1].
+        alpha2: restitution coefficient ball–deflector (Eq. 16), in [0, 1].
+        preload: F_A/M (m/s²), > −gravity (physics.md (1): the text's "F_A · M").
+        gravity: g (m/s²), > 0.
+    """
+
+    u0: float = 10e-6
+    frequency: float = 20e3
+    mass_ratio: float = 200.0
+    alpha1: float = 0.9
+    alpha2: float = 0.7
+    preload: float = 10.0
+    gravity: float = 9.81
+
+    def __check_init__(self):
+        # Only validate concrete Python numbers (traced values pass through for grad/vmap).
+        vals = {k: getattr(self, k) for k in
+                ("u0", "frequency", "mass_ratio", "alpha1", "alpha2", "preload", "gravity")}
+        if not all(isinstance(v, (int, float)) for v in vals.values()):
+            return
+        _check("u0", vals["u0"], vals["u0"] >= 0, "u0 >= 0 (m)")
+        _check("frequency", vals["frequency"], vals["frequency"] > 0, "frequency > 0 (Hz)")
+        _check("mass_ratio", vals["mass_ratio"], vals["mass_ratio"] > 0, "mass_ratio > 0")
+        _check("alpha1", vals["alpha1"], 0 <= vals["alpha1"] <= 1, "0 <= alpha1 <= 1")
+        _check("alpha2", vals["alpha2"], 0 <= vals["alpha2"] <= 1, "0 <= alpha2 <= 1")
+        _check("gravity", vals["gravity"], vals["gravity"] > 0, "gravity > 0 (m/s^2)")
+        _check("preload", vals["preload"], vals["preload"] > -vals["gravity"],
+               f"preload > -gravity = {-vals['gravity']} (m/s^2)")
+
+    # ---- derived, dimensionless quantities -------------------------------------------------
+    @property
+    def omega(self):
+        return 2.0 * math.pi * self.frequency
+
+    @property
+    def length_scale(self):
+        """ℓ = u0 + (g + |F_A/M|)/Ω² (m)."""
+        return self.u0 + (self.gravity + jnp.abs(self.preload)) / self.omega**2
+
+    def scales(self):
+        """(ℓ, Ω, ℓΩ): length, rate and velocity units of the dimensionless map."""
+        ell = self.length_scale
+        return ell, self.omega, ell * self.omega
+
+    def dimensionless(self):
+        """(A, ε, a) = (u0/ℓ, g/(ℓΩ²), (F_A/M)/(ℓΩ²))."""
+        ell = self.length_scale
+        acc = ell * self.omega**2
+        return self.u0 / ell, self.gravity / acc, self.preload / acc
+
+    def to_dict(self) -> dict:
+        return {k: float(getattr(self, k)) for k in
+                ("u0", "frequency", "mass_ratio", "alpha1", "alpha2", "preload", "gravity")}
+
+
+class ImpactInfo(NamedTuple):
+    """What happened during one map step (SI units, per unit ball mass)."""
+
+    flight_time: jax.Array  #: time to the next ball–plunger contact state (s)
+    deflector_hits: jax.Array  #: deflector impacts resolved explicitly (Zeno tails not counted)
+    deflector_impulse: jax.Array  #: Σ (1+α2)|v_in| + support impulses while resting (m/s)
+    deflector_energy: jax.Array  #: Σ ½(1−α2²) v_in² over deflector impacts (J/kg)
+    status: jax.Array  #: a `Status` code
+    impact_speed: jax.Array  #: relative approach speed at the final contact (m/s)
+    rest_time: jax.Array  #: time into the step at which the ball came to rest (s; inf: never)
+    pinch_time: jax.Array  #: time of the pinch (s; inf: none); flight_time − pinch_time is stack
+    carry_time: jax.Array  #: duration of the carry phase at the start of the step (s)
+    iterations: jax.Array  #: root-finder iterations used
+
+
+# ---------------------------------------------------------------------------------------------
+# The pinch: sequential sub-impacts, computed once per model for a unit direction.
+# ---------------------------------------------------------------------------------------------
+def pinch_outcome(mu, alpha1, alpha2, v0, q0, iters: int = PINCH_ITERS):
+    """Resolve the pinch sequence from ball/plunger velocities (v0, q0) (dimensionless).
+
+    While the plunger approaches the ball (q − v < 0) apply the plunger–ball law
+    (α1, momentum v + μq conserved); else while the ball moves into the deflector
+    (v < 0) reflect it with α2; else stop (both contacts separate). The laws are
+    linear and homogeneous, so the outcome for λ(v0, q0), λ > 0, is λ times this one.
+
+    After ``iters`` explicit sub-impacts a sequence that has not separated is in
+    its geometric regime (real eigenvalues of the pair map A = BD∘PB): its tail is
+    summed in closed form, velocities → 0, impulse = remaining momentum, energy a
+    discrete Lyapunov sum Σ (cᵀAᵏz)² (c: the ball row of PB).
+
+    Returns (v_f, q_f, impulse, energy, n_deflector_subimpacts, separated, resolved);
+    ``resolved`` is false when the sequence neither separated nor is geometric
+    (complex eigenvalues: it would separate after more than ``iters`` sub-impacts).
+    """
+    dt = jnp.result_type(v0, float)
+    mu = jnp.asarray(mu, dt)
+    a1 = jnp.asarray(alpha1, dt)
+    a2 = jnp.asarray(alpha2, dt)
+
+    def pb(v, q):
+        vn = ((1.0 - mu * a1) * v + mu * (1.0 + a1) * q) / (1.0 + mu)
+        qn = ((1.0 + a1) * v + (mu - a1) * q) / (1.0 + mu)
+        return vn, qn
+
+    def body(_, c):
+        v, q, imp, eng, n, done, last_pb = c
+        approach_p = q - v < 0
+        approach_d = (~approach_p) & (v < 0)
+        vp, qp = pb(v, q)
+        vn = jnp.where(approach_p, vp, jnp.where(approach_d, -a2 * v, v))
+        qn = jnp.where(approach_p, qp, q)
+        imp = imp + jnp.where(approach_d, (1.0 + a2) * (-v), 0.0)
+        eng = eng + jnp.where(approach_d, 0.5 * (1.0 - a2 * a2) * v * v, 0.0)
+        n = n + approach_d.astype(n.dtype)
+        done_n = done | ~(approach_p | approach_d)
+        keep = done
+        return (jnp.where(keep, v, vn), jnp.where(keep, q, qn), jnp.where(keep, c[2], imp),
+                jnp.where(keep, c[3], eng), jnp.where(keep, c[4], n), done_n,
+                jnp.where(keep, last_pb, approach_p))
+
+    z = jnp.zeros((), dt)
+    init = (jnp.asarray(v0, dt), jnp.asarray(q0, dt), z, z, jnp.zeros((), jnp.int32),
+            jnp.zeros((), bool), jnp.zeros((), bool))
+    v, q, imp, eng, n, done, last_pb = lax.fori_loop(0, iters, body, init)
+
+    # Closed-form tail (only used when not separated): bring the state to "before PB".
+    vin = jnp.where(last_pb & (v < 0), v, 0.0)
+    imp_t = (1.0 + a2) * (-vin)
+    eng_t = 0.5 * (1.0 - a2 * a2) * vin * vin
+    v_b = jnp.where(last_pb & (v < 0), -a2 * v, v)
+    # Pair map A = BD·PB on (v, q); c = ball row of PB.
+    p11, p12 = (1.0 - mu * a1) / (1.0 + mu), mu * (1.0 + a1) / (1.0 + mu)
+    p21, p22 = (1.0 + a1) / (1.0 + mu), (mu - a1) / (1.0 + mu)
+    m11, m12, m21, m22 = -a2 * p11, -a2 * p12, p21, p22
+    # S = c cᵀ + Aᵀ S A for symmetric S = [[s, t], [t, u]]: a 3×3 linear system.
+    lhs = jnp.array([
+        [1.0 - m11 * m11, -2.0 * m11 * m21, -m21 * m21],
+        [-m11 * m12, 1.0 - (m11 * m22 + m12 * m21), -m21 * m22],
+        [-m12 * m12, -2.0 * m12 * m22, 1.0 - m22 * m22],
+    ], dtype=dt)
+    rhs = jnp.array([p11 * p11, p11 * p12, p12 * p12], dtype=dt)
+    s, t, u = jnp.linalg.solve(lhs, rhs)
+    eng_tail = 0.5 * (1.0 - a2 * a2) * (s * v_b * v_b + 2.0 * t * v_b * q + u * q * q)
+    imp_tail = -(v_b + mu * q)  # momentum → 0
+    imp = jnp.where(done, imp, imp + imp_t + imp_tail)
+    eng = jnp.where(done, eng, eng + eng_t + eng_tail)
+    v = jnp.where(done, v, 0.0)
+    q = jnp.where(done, q, 0.0)
+    tr, det = m11 + m22, m11 * m22 - m12 * m21
+    geometric = tr * tr - 4.0 * det >= 0  # real eigenvalues: no late separation
+    return v, q, imp, eng, n, done, done | geometric
+
+
+# ---------------------------------------------------------------------------------------------
+# The impact map
+# ---------------------------------------------------------------------------------------------
+class _Consts(NamedTuple):
+    A: jax.Array
+    eps_g: jax.Array
+    a: jax.Array
+    mu: jax.Array
+    a1: jax.Array
+    a2: jax.Array
+    c2: tuple  # per segment kind
+    amp: tuple
+    kappa_tol: jax.Array
+    eps: float
+
+
+def _consts(model: FreeMassDrill, dt) -> _Consts:
+    A, eg, a = (jnp.asarray(v, dt) for v in model.dimensionless())
+    mu = jnp.asarray(model.mass_ratio, dt)
+    c2 = (-0.5 * a, -0.5 * (eg + a), -0.5 * (eg + a * mu / (1.0 + mu)))
+    amp = (A, A, A * mu / (1.0 + mu))
+    eps = float(jnp.finfo(dt).eps)
+    return _Consts(A, eg, a, mu, jnp.asarray(model.alpha1, dt), jnp.asarray(model.alpha2, dt),
+                   c2, amp, 64.0 * eps * (A + jnp.abs(a)), eps)
+
+
+def _by_kind(kind, values):
+    return jnp.where(kind == REST, values[1], jnp.where(kind == CARRY, values[2], values[0]))
+
+
+def _stick(k: _Consts, r, kappa, sphi):
+    """The sticking predicate of docs/contact_rules.md (chatter shorter than T_c).
+
+    κ < 0 (the plunger pulls away downward faster than gravity) and the chatter
+    that r would start lasts at most T_c; at rounding level (|κ| ≤ κ_tol) the
+    sign of dκ/dφ = −A sin φ decides.
+    """
+    pulls = (kappa < -k.kappa_tol) | ((kappa <= k.kappa_tol) & (sphi > 0))
+    return pulls & (r <= 0.5 * (1.0 - k.a1) * jnp.abs(kappa) * STICK_TIME)
+
+
+class _Carry(NamedTuple):
+    kind: jax.Array
+    g0: jax.Array
+    g1: jax.Array
+    cph: jax.Array
+    sph: jax.Array
+    ph: jax.Array
+    s: jax.Array
+    rem: jax.Array
+    vin: jax.Array
+    zeno: jax.Array
+    rest_at: jax.Array
+    hits: jax.Array
+    imp: jax.Array
+    eng: jax.Array
+    done: jax.Array
+    outcome: jax.Array
+    iters: jax.Array
+
+
+def _opaque_one(x):
+    """The int 1, computed from data so that the compiler cannot see it (materialize)."""
+    return 1 + jnp.minimum(jnp.isnan(x.reshape(-1)[0]).astype(jnp.int32), 0)
+
+
+def _init(k: _Consts, z):
+    ph = jnp.mod(z[..., 0], TWO_PI)
+    X, Vx, Vy = z[..., 1], z[..., 2], z[..., 3]
+    one = _opaque_one(z)
+    cph, sph = materialize(lambda p: (jnp.cos(p), jnp.sin(p)), (ph,), one)
+    U = X - k.A * cph
+    p = Vx + k.A * sph
+    r = p - Vy
+    tol_u = 1e-9 + 8 * k.eps * (1 + jnp.abs(X))
+    tol_r = 1e-9 + 8 * k.eps * (1 + jnp.abs(Vx) + jnp.abs(Vy))
+    finite = jnp.all(jnp.isfinite(z), axis=-1)
+    valid = finite & (U >= -tol_u) & (r >= -tol_r)
+    U = jnp.maximum(U, 0.0)
+    r = jnp.maximum(r, 0.0)
+    kappa = k.A * cph - k.a
+    carry = _stick(k, r, kappa, sph)
+    # Ball squeezed between plunger and deflector and moving into the deflector: an
+    # instantaneous pinch from the current velocities (resolved per lane later).
+    vtiny = 8 * k.eps * (1 + jnp.abs(Vx) + jnp.abs(Vy))
+    squeeze = valid & ~carry & (U <= SQUEEZE_HEIGHT) & (Vy < -vtiny)
+    # FLIGHT: deflector time (Eq. 28, stable form) and incoming speed.
+    D = jnp.sqrt(Vy * Vy + 2.0 * k.eps_g * U)
+    sw = jnp.where(Vy > 0, (Vy + D) / k.eps_g, 2.0 * U / jnp.where(D - Vy > 0, D - Vy, 1.0))
+    # CARRY: plastic contact, then release where A cos φ rises through a.
+    pc = (Vy + k.mu * p) / (1.0 + k.mu)
+    ratio = k.a / jnp.where(k.A > 0, k.A, 1.0)
+    ph_rel = TWO_PI - jnp.arccos(jnp.clip(ratio, -1.0, 1.0))
+    t_rel = jnp.where((k.A > 0) & (ratio < 1.0), jnp.mod(ph_rel - ph, TWO_PI), jnp.inf)
+    # A ball lying on the deflector (U = 0, Vy = 0: a stack release) starts at rest.
+    resting = ~carry & ~squeeze & (U <= tol_u) & (jnp.abs(Vy) <= vtiny)
+    zero = jnp.zeros_like(ph)
+    kind = jnp.where(carry, CARRY, jnp.where(resting, REST, FLIGHT)).astype(jnp.int32)
+    g0 = jnp.where(carry, U, zero)
+    # (a plunger at rest on the ball to rounding, as after a landing, is at rest)
+    p_rest = jnp.where(jnp.abs(p) <= vtiny, 0.0, p)
+    g1 = jnp.where(carry, pc, jnp.where(resting, p_rest, r))
+    # The first step leaves the contact with the cubic/quartic bounds (events.contact_step);
+    # it is stored as the pending certified step of the loop.
+    h0 = materialize(contact_step, (g0, g1, _by_kind(kind, k.c2), _by_kind(kind, k.amp), cph, sph,
+                                    k.kappa_tol), one)
+    c = _Carry(
+        kind=kind, g0=g0, g1=g1, cph=cph, sph=sph, ph=ph, s=zero,
+        rem=jnp.where(carry, t_rel, jnp.where(resting, jnp.inf, sw)), vin=D, zeno=h0,
+        rest_at=jnp.where(resting, zero, jnp.inf),
+        hits=jnp.zeros(ph.shape, jnp.int32), imp=zero, eng=zero,
+        done=~valid | squeeze, outcome=jnp.where(squeeze, _SQUEEZE, _NONE).astype(jnp.int32),
+        iters=jnp.zeros(ph.shape, jnp.int32))
+    return c, valid, carry, pc, squeeze, p
+
+
+def _iterate(k: _Consts, c: _Carry) -> _Carry:
+    """One certified step of every unfinished lane (see vibrojax.events)."""
+    act = ~c.done
+    c2 = _by_kind(c.kind, k.c2)
+    amp = _by_kind(c.kind, k.amp)
+    one = _opaque_one(c.iters)
+    h = materialize(safe_step, (c.g0, c.g1, c2, amp, c.cph, c.sph), one)
+    # ``zeno`` holds a step certified earlier: a leg's first step, or a Zeno tail.
+    forced = c.zeno > 0
+    converged = (h <= 16.0 * k.eps * c.s) & ~forced
+    h = jnp.where(forced, c.zeno, h)
+    at_end = h >= c.rem
+    h = jnp.where(converged, 0.0, jnp.minimum(h, c.rem))
+    trig = materialize(shift_trig, (h,), one)
+    g0, g1, cph, sph = taylor_shift(c.g0, c.g1, c2, amp, c.cph, c.sph, h, trig)
+    ph = jnp.mod(c.ph + h, TWO_PI)
+    s = c.s + h
+    rem = c.rem - h
+    tail_step = forced & (c.s > 0)  # a Zeno tail (the ball still bouncing), not a first step
+    imp = c.imp + jnp.where((c.kind == REST) & ~tail_step, k.eps_g * h, 0.0)
+    rest_at = jnp.where(tail_step & (c.kind == REST), s, c.rest_at)
+
+    # Deflector impact at the end of a flight segment.
+    bounce = at_end & (c.kind == FLIGHT) & ~converged
+    vin = c.vin
+    w = k.a2 * vin
+    U0 = g0
+    U1 = g1 - vin
+    hw = w * w / (2.0 * k.eps_g)
+    t_rest = jnp.where(k.a2 < 1.0, 2.0 * w / (k.eps_g * jnp.where(k.a2 < 1.0, 1.0 - k.a2, 1.0)),
+                       jnp.inf)
+    hz = materialize(safe_step, (U0 - hw, U1, k.c2[1], k.A, cph, sph), one)
+    close = bounce & ((hz >= t_rest) | (w <= 0)) & (U0 - hw >= 0)
+    hits = c.hits + bounce.astype(jnp.int32)
+    imp = imp + jnp.where(bounce, (1.0 + k.a2) * vin, 0.0)
+    eng = c.eng + jnp.where(bounce, 0.5 * (1.0 - k.a2 * k.a2) * vin * vin, 0.0)
+    tail = jnp.where(k.a2 < 1.0, (1.0 + k.a2) * w / jnp.where(k.a2 < 1.0, 1.0 - k.a2, 1.0), 0.0)
+    imp = imp + jnp.where(close, tail, 0.0)
+    eng = eng + jnp.where(close, 0.5 * w * w, 0.0)
+
+    kind = jnp.where(close, REST, c.kind)
+    g1 = jnp.where(close, U1, jnp.where(bounce, U1 - w, g1))
+    rem = jnp.where(close, jnp.inf, jnp.where(bounce, 2.0 * w / k.eps_g, rem))
+    zeno = jnp.where(close, jnp.where(w > 0, t_rest, 0.0), 0.0)
+    rest_at = jnp.where(close & (w <= 0), s, rest_at)
+    vin = jnp.where(bounce, w, vin)
+
+    # Lane finished: a contact found, or the carry phase ended (release).
+    release = at_end & (c.kind == CARRY) & ~converged
+    outcome = jnp.where(converged, jnp.where(c.kind == FLIGHT, _PLUNGER,
+                                             jnp.where(c.kind == REST, _PINCH, _CARRY_PINCH)),
+                        jnp.where(release, _RELEASE, _NONE))
+    done = converged | release
+    new = _Carry(kind, g0, g1, cph, sph, ph, s, rem, vin, zeno, rest_at, hits, imp, eng,
+                 done, outcome, c.iters + 1)
+    return jax.tree_util.tree_map(lambda n, o: jnp.where(act, n, o), new, c)
+
+
+def _run(k: _Consts, c: _Carry, n: int) -> _Carry:
+    return lax.fori_loop(0, n, lambda _, cc: _iterate(k, cc), c)
+
+
+def _finish(k: _Consts, z, c: _Carry, valid, carry, pinch):
+    """Turn the final loop state into the next map state and the info (dimensionless)."""
+    X0, Vx0, Vy0 = z[..., 1], z[..., 2], z[..., 3]
+    ph, s = c.ph, c.s
+    cph, sph = jnp.cos(ph), jnp.sin(ph)
+    A, mu, eg, a = k.A, k.mu, k.eps_g, k.a
+
+    # (1) ordinary plunger impact: Eqs. (24)-(26) with physics.md (2).
+    V = Vx0 - (eg + a) * s
+    Xp = X0 + s * (Vx0 - 0.5 * (eg + a) * s)
+    vb = -c.vin + eg * c.rem
+    P = vb + mu * V
+    gin = jnp.minimum(c.g1, 0.0)
+    rplus = -k.a1 * gin
+    Vp = (P - A * sph + rplus) / (1.0 + mu)
+    vbp = Vp + A * sph - rplus
+    stick = _stick(k, rplus, A * cph - a, sph)
+    st_p = jnp.where(stick, Status.STICKING, jnp.where(-gin <= GRAZE_SPEED, Status.GRAZING,
+                                                       Status.OK))
+
+    # (2) pinch outcomes per lane (see _pinches).
+    from_carry = c.outcome == _CARRY_PINCH
+    v_f, q_f, p_imp, p_eng, p_hits, sep, lam = pinch
+    # Plastic landing: stack contact until A cos φ rises through ε + a.
+    cth = (eg + a) / jnp.where(A > 0, A, 1.0)
+    stuck = (A <= 0) | (cth >= 1.0)
+    ph_r = TWO_PI - jnp.arccos(jnp.clip(cth, -1.0, 1.0))
+    holds = cph <= cth
+    dstack = jnp.where(holds & ~stuck, jnp.maximum(ph_r - ph, 0.0), 0.0)
+    ph_land = jnp.mod(ph + dstack, TWO_PI)
+    c_l, s_l = jnp.cos(ph_land), jnp.sin(ph_land)
+    imp_stack = (eg + mu * (eg + a)) * dstack - mu * A * (s_l - sph)
+    # In a carried pinch the ball momentum at arrival is v = q = −lam: impulse per unit
+    # direction already includes it (direction (−1, −1)); from rest the direction is (0, −1).
+
+    is_p = c.outcome == _PLUNGER
+    is_k = (c.outcome == _PINCH) | from_carry | (c.outcome == _SQUEEZE)
+    is_r = c.outcome == _RELEASE
+    land = is_k & ~sep
+    out_ph = jnp.where(land, ph_land, ph)
+    out_X = jnp.where(is_p, Xp, jnp.where(is_k, jnp.where(sep, A * cph, A * c_l),
+                                          c.g0 + A * cph))
+    out_Vx = jnp.where(is_p, Vp, jnp.where(is_k, jnp.where(sep, q_f - A * sph, -A * s_l),
+                                           c.g1 - A * sph))
+    out_Vy = jnp.where(is_p, vbp, jnp.where(is_k, jnp.where(sep, v_f, 0.0), c.g1))
+    status = jnp.where(is_p, st_p, jnp.where(is_k, jnp.where(sep, Status.PINCH,
+                                                             jnp.where(stuck, Status.STUCK,
+                                                                       Status.LANDED)),
+                                            Status.CARRIED))
+    imp = c.imp + jnp.where(is_k, p_imp + jnp.where(sep, 0.0, imp_stack), 0.0)
+    eng = c.eng + jnp.where(is_k, p_eng, 0.0)
+    hits = c.hits + jnp.where(is_k, p_hits, 0)
+    flight = s + jnp.where(land, dstack, 0.0)
+    speed = jnp.where(is_p, -gin, jnp.where(is_k, lam, 0.0))
+    pinch_t = jnp.where(is_k, s, jnp.inf)
+    carry_t = jnp.where(carry, jnp.where(is_r, s, jnp.where(from_carry, s, 0.0)), 0.0)
+
+    finished = c.done & valid & (c.outcome != _NONE)
+    status = jnp.where(~valid, Status.INVALID, jnp.where(finished, status, Status.BUDGET))
+    keep = ~finished
+    zn = jnp.stack([jnp.where(keep, z[..., 0], out_ph), jnp.where(keep, X0, out_X),
+                    jnp.where(keep, Vx0, out_Vx), jnp.where(keep, Vy0, out_Vy)], axis=-1)
+    f0 = jnp.zeros_like(s)
+    info = (jnp.where(keep, f0, flight), jnp.where(keep, 0, hits), jnp.where(keep, f0, imp),
+            jnp.where(keep, f0, eng), status.astype(jnp.int32), jnp.where(keep, f0, speed),
+            jnp.where(keep, jnp.inf, c.rest_at), jnp.where(keep, jnp.inf, pinch_t),
+            jnp.where(keep, f0, carry_t), c.iters)
+    return zn, info
+
+
+def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int):
+    """Per-lane pinch outcomes (v_f, q_f, impulse, energy, hits, separated, |q0|).
+
+    A plunger landing on the resting ball and a carried ball reaching the deflector
+    start from fixed directions, (0, −1) and (−1, −1): by homogeneity one sequence
+    per model serves all lanes. A squeezed ball starts from its own (v, q), so those
+    lanes (at most m per batch) are gathered and resolved individually; a squeezed
+    lane that does not fit, or whose sequence neither separates nor reaches its
+    geometric regime, is left unfinished (status BUDGET).
+    """
+    dt = c.g0.dtype
+    one = jnp.ones((), dt)
+    rest = pinch_outcome(k.mu, k.a1, k.a2, 0.0 * one, -one)
+    carr = pinch_outcome(k.mu, k.a1, k.a2, -one, -one)
+    from_carry = c.outcome == _CARRY_PINCH
+    lam = -jnp.minimum(c.g1, 0.0)
+    tab = [jnp.where(from_carry, b, a) for a, b in zip(rest, carr)]
+    v_f, q_f, imp, eng, hits, sep, ok = (tab[0] * lam, tab[1] * lam, tab[2] * lam,
+                                         tab[3] * lam * lam, tab[4], tab[5], tab[6])
+    def gather(cols):
+        idx = jnp.nonzero(squeeze, size=m, fill_value=0)[0]
+        real = squeeze[idx]
+        sq = jax.vmap(lambda v, q: pinch_outcome(k.mu, k.a1, k.a2, v, q, SQUEEZE_ITERS))(
+            vy0[idx], p0[idx])
+        got = jnp.zeros_like(squeeze).at[idx].set(real)
+        out = [full.at[idx].set(jnp.where(real, part, full[idx])) for full, part in zip(cols, sq)]
+        out[-1] = out[-1] & (~squeeze | got)
+        return tuple(out)
+
+    cols = (v_f, q_f, imp, eng, hits, sep, ok)
+    v_f, q_f, imp, eng, hits, sep, ok = lax.cond(jnp.any(squeeze), gather, lambda c: c, cols)
+    # A plastic landing has infinitely many sub-impacts: like Zeno tails, not counted.
+    hits = jnp.where(sep, hits, 0)
+    return (v_f, q_f, imp, eng, hits, sep, jnp.where(squeeze, 0.0, lam)), ok
+
+
+DEFAULT_RETRY = ((64, 1 / 16), (2048, 1 / 512))
+
+
+def _retry(k: _Consts, c: _Carry, extra: int, m: int) -> _Carry:
+    """Give up to m unfinished lanes ``extra`` more iterations (gathered, so others don't pay)."""
+
+    def run(c):
+        idx = jnp.nonzero(~c.done, size=m, fill_value=0)[0]
+        sub = _run(k, jax.tree_util.tree_map(lambda x: x[idx], c), extra)
+        # fill_value repeats lane 0: write back only lanes that really were unfinished.
+        real = ~c.done[idx]
+        return jax.tree_util.tree_map(
+            lambda full, part: full.at[idx].set(jnp.where(real, part, full[idx])), c, sub)
+
+    return lax.cond(jnp.any(~c.done), run, lambda c: c, c)
+
+
+def impact_map(model: FreeMassDrill, z, *, budget: int = 12,
+               retry: tuple = DEFAULT_RETRY):
+    """One step of the impact map (Eq. 27): the state after the next ball–plunger contact.
+
+    Args:
+        model: the drill's parameters.
+        z: array (..., 4) of (φ [rad], x [m], ẋ⁺ [m/s], ẏ⁺ [m/s]) just after a
+            ball–plunger contact. float32 or float64; the result has the same dtype.
+        budget: certified root-finder iterations for every lane.
+        retry: tiers ((iterations, fraction), ...): after the budget, up to
+            ceil(fraction · N) unfinished lanes of a batch of N (at least one) get
+            that many more iterations, gathered so that the others do not pay. The
+            fraction of the first tier also bounds the squeezed-ball pinches
+            resolved per batch. Lanes still unfinished return status BUDGET with
+            their input state.
+
+    Returns:
+        (z_next, info): z_next like z, info an `ImpactInfo` of arrays of shape z.shape[:-1].
+
+    Guarantee: every root-finder step is bounded by a certified lower bound on the
+    distance to the first zero of the gap function (vibrojax.events), so no earlier
+    contact can be skipped; the only inexactness is floating-point rounding in the
+    bounds (relative size eps). Pure; works under jit and vmap (prefer passing a
+    batch: under an outer vmap every lane pays the retry budget).
+    """
+    z = jnp.asarray(z)
+    if z.shape[-1:] != (4,):
+        raise ValueError(f"impact_map: z must have shape (..., 4), got {z.shape}")
+    if not jnp.issubdtype(z.dtype, jnp.floating):
+        z = z.astype(jnp.result_type(float))
+    dt = z.dtype
+    batch = z.shape[:-1]
+    zf = z.reshape(-1, 4)
+    # Rescale to dimensionless (φ, X, Vx, Vy).
+    ell, _, vel = (jnp.asarray(v, dt) for v in model.scales())
+    zd = jnp.stack([zf[:, 0], zf[:, 1] / ell, zf[:, 2] / vel, zf[:, 3] / vel], axis=-1)
+    k = _consts(model, dt)
+    c, valid, carry, pc, squeeze, p0 = _init(k, zd)
+    c = _run(k, c, budget)
+    for extra, frac in retry:
+        c = _retry(k, c, extra, max(1, math.ceil(frac * zf.shape[0])))
+    m = max(1, math.ceil(retry[0][1] * zf.shape[0])) if retry else 1
+    pinch, ok = _pinches(k, c, squeeze, zd[:, 3], p0, m)
+    c = c._replace(done=c.done & ok)
+    zn, info = _finish(k, zd, c, valid, carry, pinch)
+    tscale = 1.0 / model.omega
+    zn = jnp.stack([zn[:, 0], zn[:, 1] * ell, zn[:, 2] * vel, zn[:, 3] * vel], axis=-1)
+    flight, hits, imp, eng, status, speed, rest_t, pinch_t, carry_t, iters = info
+    out = ImpactInfo(flight * tscale, hits, imp * vel, eng * vel * vel, status, speed * vel,
+                     rest_t * tscale, pinch_t * tscale, carry_t * tscale, iters)
+    zn = zn.reshape(batch + (4,))
+    out = ImpactInfo(*(x.reshape(batch) for x in out))
+    return zn, out

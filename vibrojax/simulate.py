@@ -11,6 +11,7 @@ carry and stack phases of docs/contact_rules.md.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 
@@ -71,19 +72,14 @@ class Orbit:
         return float(np.sum(self.info.deflector_impulse)), float(rhs)
 
 
-def _make_stepper(model: FreeMassDrill, chunk: int, budget: int):
-    def one(z):
+@functools.partial(jax.jit, static_argnames=("chunk", "budget"))
+def _run_chunk(model: FreeMassDrill, z, chunk: int, budget: int):
+    """``chunk`` map steps from z (one lane), stacked."""
+    def body(z, _):
         zn, info = impact_map(model, z[None], budget=budget)
-        return zn[0], jax.tree_util.tree_map(lambda x: x[0], info)
-
-    @jax.jit
-    def run(z):
-        def body(z, _):
-            zn, info = one(z)
-            return zn, (zn, info)
-        return jax.lax.scan(body, z, None, length=chunk)
-
-    return run
+        zn, info = zn[0], jax.tree_util.tree_map(lambda x: x[0], info)
+        return zn, (zn, info)
+    return jax.lax.scan(body, z, None, length=chunk)
 
 
 def simulate(model: FreeMassDrill, z0, t0: float = 0.0, n: int | None = None,
@@ -106,7 +102,6 @@ def simulate(model: FreeMassDrill, z0, t0: float = 0.0, n: int | None = None,
     if z0.shape != (4,):
         raise ValueError(f"simulate: z0 must have shape (4,), got {z0.shape}")
     limit = min(n if n is not None else max_steps, max_steps)
-    run = _make_stepper(model, chunk, budget)
     dtype = jnp.result_type(float)
     z = jnp.asarray(z0, dtype)
     states, infos, times = [z0[None]], [], [np.array([t0])]
@@ -116,7 +111,7 @@ def simulate(model: FreeMassDrill, z0, t0: float = 0.0, n: int | None = None,
         from tqdm.auto import tqdm
         bar = tqdm(total=limit if t_end is None else t_end - t0, unit="step" if t_end is None else "s")
     while done < limit:
-        zc, (zs, info) = run(z)
+        zc, (zs, info) = _run_chunk(model, z, chunk, budget)
         zs = np.asarray(zs, np.float64)
         info = jax.tree_util.tree_map(np.asarray, info)
         dt = np.asarray(info.flight_time, np.float64)

@@ -16,6 +16,7 @@ velocities ℓΩ with ℓ = u0 + (g + |F_A/M|)/Ω²).
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from typing import NamedTuple
 
@@ -293,6 +294,12 @@ def _init(k: _Consts, z):
     finite = jnp.all(jnp.isfinite(z), axis=-1)
     valid = finite & (U >= -tol_u) & (r >= -tol_r)
     U = jnp.maximum(U, 0.0)
+    # A slightly closing contact (r < 0 within tolerance) is made plastic, conserving
+    # Vy + μVx, so that the momentum identity stays exact.
+    d = jnp.maximum(-r, 0.0)
+    Vx = Vx + d / (1.0 + k.mu)
+    Vy = Vy - k.mu * d / (1.0 + k.mu)
+    p = Vx + k.A * sph
     r = jnp.maximum(r, 0.0)
     kappa = k.A * cph - k.a
     carry = _stick(k, r, kappa, sph)
@@ -327,7 +334,8 @@ def _init(k: _Consts, z):
         hits=jnp.zeros(ph.shape, jnp.int32), imp=zero, eng=zero,
         done=~valid | squeeze, outcome=jnp.where(squeeze, _SQUEEZE, _NONE).astype(jnp.int32),
         iters=jnp.zeros(ph.shape, jnp.int32))
-    return c, valid, carry, pc, squeeze, p
+    zc = jnp.stack([z[..., 0], X, Vx, Vy], axis=-1)
+    return c, valid, carry, squeeze, p, zc
 
 
 def _iterate(k: _Consts, c: _Carry) -> _Carry:
@@ -515,6 +523,7 @@ def _retry(k: _Consts, c: _Carry, extra: int, m: int) -> _Carry:
     return lax.cond(jnp.any(~c.done), run, lambda c: c, c)
 
 
+@functools.partial(jax.jit, static_argnames=("budget", "retry"))
 def impact_map(model: FreeMassDrill, z, *, budget: int = 12,
                retry: tuple = DEFAULT_RETRY):
     """One step of the impact map (Eq. 27): the state after the next ball–plunger contact.
@@ -537,8 +546,10 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 12,
     Guarantee: every root-finder step is bounded by a certified lower bound on the
     distance to the first zero of the gap function (vibrojax.events), so no earlier
     contact can be skipped; the only inexactness is floating-point rounding in the
-    bounds (relative size eps). Pure; works under jit and vmap (prefer passing a
-    batch: under an outer vmap every lane pays the retry budget).
+    bounds (relative size eps). Pure and jitted (the model is a pytree argument,
+    so one compilation serves all parameter values of a shape and dtype); works
+    under jit, vmap and grad (prefer passing a batch: under an outer vmap every
+    lane pays the retry budgets).
     """
     z = jnp.asarray(z)
     if z.shape[-1:] != (4,):
@@ -552,7 +563,7 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 12,
     ell, _, vel = (jnp.asarray(v, dt) for v in model.scales())
     zd = jnp.stack([zf[:, 0], zf[:, 1] / ell, zf[:, 2] / vel, zf[:, 3] / vel], axis=-1)
     k = _consts(model, dt)
-    c, valid, carry, pc, squeeze, p0 = _init(k, zd)
+    c, valid, carry, squeeze, p0, zd = _init(k, zd)
     c = _run(k, c, budget)
     for extra, frac in retry:
         c = _retry(k, c, extra, max(1, math.ceil(frac * zf.shape[0])))
@@ -562,6 +573,8 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 12,
     zn, info = _finish(k, zd, c, valid, carry, pinch)
     tscale = 1.0 / model.omega
     zn = jnp.stack([zn[:, 0], zn[:, 1] * ell, zn[:, 2] * vel, zn[:, 3] * vel], axis=-1)
+    returned = (info[4] == Status.BUDGET) | (info[4] == Status.INVALID)
+    zn = jnp.where(returned[:, None], zf, zn)  # bit-exact input, not a rescaled copy
     flight, hits, imp, eng, status, speed, rest_t, pinch_t, carry_t, iters = info
     out = ImpactInfo(flight * tscale, hits, imp * vel, eng * vel * vel, status, speed * vel,
                      rest_t * tscale, pinch_t * tscale, carry_t * tscale, iters)

@@ -1,0 +1,93 @@
+"""The certified root finder never skips a root (vibrojax.events)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from vibrojax.events import contact_step, first_positive_root, safe_step, taylor_shift
+
+
+def _walk(g0, g1, c2, amp, phi, n=400, tmax=60.0):
+    """Iterate certified steps from (g0, g1) at phase phi; return the position reached."""
+    cph, sph = jnp.cos(phi), jnp.sin(phi)
+    h0 = contact_step(g0, g1, c2, amp, cph, sph, 1e-13)
+
+    def body(_, c):
+        s, g0, g1, cph, sph, first = c
+        h = jnp.where(first, h0, safe_step(g0, g1, c2, amp, cph, sph))
+        h = jnp.minimum(h, tmax - s)
+        g0, g1, cph, sph = taylor_shift(g0, g1, c2, amp, cph, sph, h)
+        return s + h, g0, g1, cph, sph, jnp.zeros_like(first)
+
+    init = (jnp.zeros_like(g0), g0, g1, cph, sph, jnp.ones(g0.shape, bool))
+    return lax.fori_loop(0, n, body, init)[0]
+
+
+def _gap(c0, c1, c2, amp, phi, s):
+    return c0 + c1 * s + c2 * s**2 - amp * (np.cos(phi + s) - np.cos(phi))
+
+
+def test_first_positive_root_cases():
+    r = np.asarray(first_positive_root(jnp.array([1.0, 1.0, 1.0, 0.0, 1.0, 1.0]),
+                                       jnp.array([0.0, -3.0, 1.0, -1.0, -3.0, 1.0]),
+                                       jnp.array([-1.0, 0.0, 0.0, 2.0, 2.0, 2.0])))
+    np.testing.assert_allclose(r[:5], [1.0, 1 / 3, np.inf, 0.0, 0.5])
+    assert r[5] == np.inf
+
+
+def test_never_skips_a_root_random_gaps():
+    """Dense sampling (an independent check): no sampled point before the reached one
+    has a negative gap, and the reached point is a root (or the horizon)."""
+    rng = np.random.default_rng(1)
+    n = 4000
+    c1 = rng.uniform(-1, 1.5, n) * rng.choice([1e-6, 1e-3, 1.0], n)
+    c2 = -0.5 * rng.uniform(0, 0.2, n)
+    amp = rng.uniform(0.2, 1.0, n)
+    phi = rng.uniform(0, 2 * np.pi, n)
+    # the gap starts at a contact (g0 = 0) and separates (g'(0) = c1 + A sin φ ≥ 0)
+    g1 = np.abs(c1 + amp * np.sin(phi))
+    c1 = g1 - amp * np.sin(phi)
+    s = np.asarray(_walk(jnp.zeros(n), jnp.asarray(g1), jnp.asarray(c2), jnp.asarray(amp),
+                         jnp.asarray(phi)))
+    grid = np.linspace(0, 1, 20001)[1:]
+    for i in range(n):
+        ss = grid * s[i]
+        g = _gap(0.0, c1[i], c2[i], amp[i], phi[i], ss)
+        scale = 1e-12 * (1 + np.abs(c1[i]) * s[i] + abs(c2[i]) * s[i] ** 2)
+        assert g[:-1].min() > -scale, f"lane {i}: skipped a root before {s[i]}"
+        if s[i] < 60.0 - 1e-9:
+            assert abs(_gap(0.0, c1[i], c2[i], amp[i], phi[i], s[i])) < 1e-9 * (1 + s[i] ** 2)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_taylor_shift_matches_direct(dtype):
+    rng = np.random.default_rng(2)
+    phi = rng.uniform(0, 6.3, 100)
+    h = 10.0 ** rng.uniform(-8, 1, 100)
+    c0, c1, c2, amp = 0.3, -0.2, -0.05, 0.9
+    g0 = c0 - amp * np.cos(phi)
+    g1 = c1 + amp * np.sin(phi)
+    out = taylor_shift(*(jnp.asarray(v, dtype) for v in (g0, g1, c2, amp, np.cos(phi),
+                                                           np.sin(phi), h)))
+    want = (c0 + c1 * h + c2 * h**2 - amp * np.cos(phi + h),
+            c1 + 2 * c2 * h + amp * np.sin(phi + h), np.cos(phi + h), np.sin(phi + h))
+    tol = 1e-12 if dtype == jnp.float64 else 2e-5
+    for o, w in zip(out, want):
+        np.testing.assert_allclose(np.asarray(o), w, atol=tol)
+
+
+def test_taylor_shift_small_steps_no_cancellation():
+    """For tiny steps from a contact the increment is accurate to relative rounding."""
+    phi, amp, c2, g1 = 1.0, 1.0, -0.1, 1e-7
+    h = 1e-7
+    out = taylor_shift(0.0, g1, c2, amp, np.cos(phi), np.sin(phi), h)
+    exact = g1 * h + c2 * h**2 + amp * (np.cos(phi) * (1 - np.cos(h)) + np.sin(phi) * (np.sin(h) - h))
+    # reference with mpmath
+    import mpmath as mp
+    mp.mp.dps = 40
+    ex = mp.mpf(g1) * h + c2 * mp.mpf(h) ** 2 + amp * (mp.cos(phi) - mp.cos(phi + mp.mpf(h))
+                                                       - mp.mpf(h) * mp.sin(phi))
+    assert abs(float(out[0]) - float(ex)) <= 1e-14 * abs(float(ex))
+    assert np.isfinite(exact)

@@ -108,7 +108,7 @@ DPS = 40
 TAU = mpf("1e-30")          # gap threshold of the trivial-zero rule (dimensionless)
 TOUCH = mpf("1e-30")        # a local minimum of the gap below this is a contact
 T_C = mpf("1e-6")           # chatter closure time (dimensionless)
-GRAZE = mpf("1e-9")         # grazing threshold on |r-| (dimensionless)
+GRAZE_FACTOR = 8            # grazing threshold on |r-|: 8 sqrt(eps) (dimensionless)
 MAX_BOUNCES = 20000         # explicit deflector bounces per step (then BUDGET)
 PINCH_MAX_SUB = 200000      # explicit pinch sub-impacts
 PINCH_EXPLICIT_BIG = 4000   # explicit sub-impacts before the eigen tail (mu >= 1e4)
@@ -761,7 +761,7 @@ def _plunger_impact(m, st, phi, sc, Xs, Vxs, Vyb, kind):
     kappa = A * mp.cos(ph) - m.a
     if m.sticking(rp, kappa):
         status = "STICKING"
-    elif abs(r_raw) <= GRAZE:
+    elif abs(r_raw) <= GRAZE_FACTOR * mp.sqrt(m.eps):
         status = "GRAZING"
     else:
         status = "OK"

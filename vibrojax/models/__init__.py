@@ -1,5 +1,5 @@
 """Model hierarchy: one module per model (parameters, event geometry, impact laws)."""
 
-from .free_mass import FreeMassDrill, ImpactInfo, Status, impact_map, pinch_outcome
+from .free_mass import FreeMassDrill, ImpactInfo, Status, drill_map, impact_map, pinch_outcome
 
-__all__ = ["FreeMassDrill", "ImpactInfo", "Status", "impact_map", "pinch_outcome"]
+__all__ = ["FreeMassDrill", "ImpactInfo", "Status", "drill_map", "impact_map", "pinch_outcome"]

@@ -27,11 +27,13 @@ from jax import lax
 
 from ..events import contact_step, materialize, safe_step, shift_trig, taylor_shift
 
-__all__ = ["FreeMassDrill", "Status", "ImpactInfo", "impact_map", "pinch_outcome", "STICK_TIME"]
+__all__ = [
+    "FreeMassDrill", "Status", "ImpactInfo", "impact_map", "drill_map", "pinch_outcome", "STICK_TIME",
+]
 
 TWO_PI = 2.0 * math.pi
 STICK_TIME = 1e-6  # T_c: chatter lasting at most this (in 1/Ω) is closed as sticking
-GRAZE_SPEED = 1e-9  # |relative velocity| (in ℓΩ) below which a contact counts as grazing
+GRAZE_FACTOR = 8.0  # a contact with |relative velocity| ≤ 8·sqrt(eps) (in ℓΩ) is grazing
 PINCH_ITERS = 4096  # explicit sub-impacts of the pinch sequence (once per model)
 SQUEEZE_ITERS = 256  # explicit sub-impacts of a per-lane pinch (squeezed ball)
 SQUEEZE_HEIGHT = 1e-8  # ball height (in ℓ) below which a ball moving down is squeezed
@@ -44,7 +46,7 @@ class Status(enum.IntEnum):
     """Outcome of one map step (``info.status``)."""
 
     OK = 0  #: ordinary ball–plunger impact (after any number of deflector impacts)
-    GRAZING = 1  #: plunger contact with relative speed ≤ 1e-9 ℓΩ (no momentum if not closing)
+    GRAZING = 1  #: contact at relative speed ≤ 8√eps ℓΩ: within rounding of a tangency
     STICKING = 2  #: impact left the ball stuck to the plunger (chatter closed); next step carries
     CARRIED = 3  #: the ball was carried by the plunger and released with zero relative velocity
     PINCH = 4  #: plunger landed on the resting ball; the sub-impact sequence separated
@@ -417,7 +419,7 @@ def _finish(k: _Consts, z, c: _Carry, valid, carry, pinch):
     Vp = (P - A * sph + rplus) / (1.0 + mu)
     vbp = Vp + A * sph - rplus
     stick = _stick(k, rplus, A * cph - a, sph)
-    st_p = jnp.where(stick, Status.STICKING, jnp.where(-gin <= GRAZE_SPEED, Status.GRAZING,
+    st_p = jnp.where(stick, Status.STICKING, jnp.where(-gin <= GRAZE_FACTOR * math.sqrt(k.eps), Status.GRAZING,
                                                        Status.OK))
 
     # (2) pinch outcomes per lane (see _pinches).
@@ -581,3 +583,22 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 12,
     zn = zn.reshape(batch + (4,))
     out = ImpactInfo(*(x.reshape(batch) for x in out))
     return zn, out
+
+
+def drill_map(model: FreeMassDrill, *, budget: int = 12, retry: tuple = DEFAULT_RETRY):
+    """The impact map as a batched point map for the set-oriented engine.
+
+    Returns f with f(Z) for Z of shape (B, 4) giving the images (B, 4); lanes the
+    map could not resolve (BUDGET) or that are not valid states (INVALID) map to
+    NaN, so the engine drops them instead of taking them as fixed points. A STUCK
+    state maps to itself: it is a genuine absorbing state. ``f.batched`` is True.
+    """
+
+    def f(z):
+        zn, info = impact_map(model, z, budget=budget, retry=retry)
+        bad = (info.status == Status.BUDGET) | (info.status == Status.INVALID)
+        return jnp.where(bad[..., None], jnp.nan, zn)
+
+    f.batched = True
+    f.model = model
+    return f

@@ -1,0 +1,60 @@
+"""Results do not depend on the number of devices the test points are sharded over."""
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+
+SCRIPT = textwrap.dedent(
+    """
+    import sys
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from vibrojax.boxes import BoxGrid, MonteCarlo
+    from vibrojax.setoriented import BoxMap, relative_attractor
+    from vibrojax.transfer import transition_matrix
+
+    def henon(z):
+        return jnp.stack([1.0 - 1.4 * z[0] ** 2 + z[1], 0.3 * z[0]])
+
+    devices = int(sys.argv[2])
+    assert jax.device_count() == devices, jax.devices()
+    grid = BoxGrid([-1.5, -0.4], [1.5, 0.4])
+    # 1010 points / 20 per box = 51 boxes per call: 51 on one device, 52 on two
+    chunk, pts = 1010, MonteCarlo(20, seed=5)
+    assert BoxMap(henon, grid, pts, chunk=chunk).batch == (51 if devices == 1 else 52)
+    boxes = relative_attractor(henon, grid, 11, pts, progress=False, chunk=chunk)
+    T = transition_matrix(henon, boxes, pts, progress=False, chunk=chunk)
+    c = T.counts.tocoo()
+    np.savez(sys.argv[1], keys=boxes.keys, row=c.row, col=c.col, data=c.data)
+    """
+)
+
+
+def run(tmp_path: Path, devices: int) -> dict:
+    env = dict(os.environ)
+    env["JAX_ENABLE_X64"] = "1"
+    env["JAX_PLATFORMS"] = "cpu"
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    out = tmp_path / f"out{devices}.npz"
+    subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(out), str(devices)],
+        env=env,
+        check=True,
+        cwd=Path(__file__).resolve().parents[1],
+        timeout=300,
+    )
+    with np.load(out) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_one_and_two_devices_agree(tmp_path):
+    one = run(tmp_path, 1)
+    two = run(tmp_path, 2)
+    assert one["keys"].size > 100 and one["data"].sum() > 0.95 * 20 * one["keys"].size
+    for k in one:
+        np.testing.assert_array_equal(one[k], two[k], err_msg=k)

@@ -1,0 +1,212 @@
+"""Ulam matrices, invariant measures, attractors, basins and escape."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from vibrojax.boxes import BoxGrid, BoxSet, MonteCarlo, QuasiMonteCarlo, UniformGrid
+from vibrojax.io import load_transfer, save_transfer
+from vibrojax.setoriented import relative_attractor
+from vibrojax.transfer import (
+    TransferOperator,
+    attractors,
+    basin_fractions,
+    basins,
+    conditionally_invariant_measure,
+    density,
+    escape_rate,
+    invariant_measure,
+    mean_lifetime,
+    pipeline_throughput,
+    transition_matrix,
+)
+
+UNIT = BoxGrid([0.0], [1.0])
+
+
+def logistic(x):
+    return 4.0 * x * (1.0 - x)
+
+
+def test_logistic_invariant_density_converges():
+    # density 1 / (pi sqrt(x (1 - x))): box [a, b] has mass (2/pi)(asin sqrt b - asin sqrt a)
+    errors = {}
+    for depth in (6, 8, 10):
+        boxes = BoxSet.full(UNIT, depth)
+        T = transition_matrix(logistic, boxes, QuasiMonteCarlo(1024), progress=False)
+        assert np.all(T.escape == 0)
+        mu = invariant_measure(T)
+        lo = boxes.centers()[:, 0] - boxes.radius[0]
+        exact = (2 / np.pi) * (
+            np.arcsin(np.sqrt(lo + 2 * boxes.radius[0])) - np.arcsin(np.sqrt(lo))
+        )
+        errors[2**depth] = np.abs(mu - exact).sum()
+        np.testing.assert_allclose(density(T), mu * 2**depth)
+    print("\nlogistic r=4, Ulam invariant measure vs exact, L1 error per resolution")
+    print("  boxes   L1 error")
+    for n, e in errors.items():
+        print(f"  {n:5d}   {e:.4f}")
+    e = list(errors.values())
+    assert e[0] > e[1] > e[2]
+    assert e[2] < 0.05
+
+
+def two_well(x):
+    # fixed points -1, 1 (|f'| = 0.26: stable) and 0 (f' = 2.26: unstable); on Q the
+    # negative part is invariant and attracted to -1, the positive part to +1
+    return x + 0.4 * jnp.sin(jnp.pi * x)
+
+
+def test_two_attractors_and_basins():
+    grid = BoxGrid([-1.2], [1.6])  # basin fractions 1.2/2.8 and 1.6/2.8
+    depth = 10
+    boxes = BoxSet.full(grid, depth)
+    T = transition_matrix(two_well, boxes, 64, progress=False)
+    atts = attractors(T)
+    assert len(atts) == 2
+    assert BoxSet(grid, depth, boxes.keys[atts[0]]).contains(np.array([[-1.0]])).all()
+    assert BoxSet(grid, depth, boxes.keys[atts[1]]).contains(np.array([[1.0]])).all()
+    prob = basins(T, atts)
+    assert prob.shape == (len(boxes), 2)
+    np.testing.assert_allclose(prob.sum(axis=1), 1.0, atol=1e-12)
+    x = boxes.centers()[:, 0]
+    w = boxes.radius[0]
+    assert np.abs(prob[x < -w] - [1.0, 0.0]).max() < 1e-12
+    assert np.abs(prob[x > w] - [0.0, 1.0]).max() < 1e-12
+    frac = basin_fractions(prob, boxes)
+    np.testing.assert_allclose(frac, [1.2 / 2.8, 1.6 / 2.8], atol=1.0 / 2**depth)
+    # the invariant measure from Lebesgue start: the attractors weighted by their basins
+    mu = invariant_measure(T)
+    assert np.isclose(mu.sum(), 1.0)
+    np.testing.assert_allclose([mu[a].sum() for a in atts], frac, atol=1e-12)
+    np.testing.assert_allclose(invariant_measure(T, atts[1])[atts[1]].sum(), 1.0)
+    with pytest.warns(RuntimeWarning, match="quasi-stationary"):
+        invariant_measure(T, np.arange(10))  # mass leaves these boxes for the attractor
+
+
+def test_escaped_mass_is_absorbed_nowhere():
+    # x/2 below 0.6 (into the attractor at 0), 2x from 0.6 on (straight out of [0, 1))
+    def f(x):
+        return jnp.where(x < 0.6, 0.5 * x, 2.0 * x)
+
+    depth = 6
+    boxes = BoxSet.full(UNIT, depth)
+    T = transition_matrix(f, boxes, UniformGrid(1000), progress=False)
+    lo = boxes.centers()[:, 0] - boxes.radius[0]
+    hi = lo + 2 * boxes.radius[0]
+    frac_in = np.clip((0.6 - lo) / (hi - lo), 0.0, 1.0)  # share of each box below 0.6
+    np.testing.assert_allclose(T.escape, 1.0 - frac_in, atol=1e-3)
+    np.testing.assert_array_equal(np.asarray(T.counts.sum(axis=1)).ravel(), T.kept)
+    assert np.all(T.n_points == 1000)
+    kept_rows = T.kept > 0
+    np.testing.assert_allclose(np.asarray(T.matrix.sum(axis=1)).ravel()[kept_rows], 1.0)
+    np.testing.assert_allclose(
+        np.asarray(T.substochastic.sum(axis=1)).ravel(), 1.0 - T.escape, atol=1e-12
+    )
+    atts = attractors(T)
+    assert len(atts) == 1 and atts[0].tolist() == [0]
+    prob = basins(T, atts)[:, 0]
+    np.testing.assert_allclose(prob, frac_in, atol=1e-3)
+    assert prob.sum() < len(boxes)  # the escaping boxes belong to no basin
+
+
+def test_tent_map_escape_rate():
+    # slope-3 tent map: the middle third leaves [0, 1] at every step, survival (2/3)^t,
+    # and the conditionally invariant density is uniform
+    def tent(x):
+        return jnp.where(x < 0.5, 3.0 * x, 3.0 * (1.0 - x))
+
+    boxes = BoxSet.full(UNIT, 10)
+    T = transition_matrix(tent, boxes, QuasiMonteCarlo(512), progress=False)
+    assert attractors(T) == []
+    assert abs(escape_rate(T) - np.log(1.5)) < 1e-3
+    assert abs(mean_lifetime(T) - 3.0) < 0.01
+    nu = conditionally_invariant_measure(T)
+    assert np.isclose(nu.sum(), 1.0) and np.all(nu >= 0)
+    assert np.abs(nu - 1.0 / len(boxes)).sum() < 0.01
+    with pytest.warns(RuntimeWarning, match="quasi-stationary"):
+        invariant_measure(T)  # no closed class: all mass leaves in the end
+
+
+def henon(z):
+    return jnp.stack([1.0 - 1.4 * z[0] ** 2 + z[1], 0.3 * z[0]])
+
+
+def test_henon_ulam_measure_approaches_orbit_statistics():
+    # natural measure from orbits: 200 orbits of 2000 steps after a 1000-step transient
+    rng = np.random.default_rng(1)
+    x, y = rng.uniform(-0.1, 0.1, 200), rng.uniform(-0.1, 0.1, 200)
+    orbit = []
+    for i in range(3000):
+        x, y = 1.0 - 1.4 * x**2 + y, 0.3 * x
+        if i >= 1000:
+            orbit.append(np.stack([x, y], 1))
+    orbit = np.concatenate(orbit)
+    grid = BoxGrid([-1.5, -0.4], [1.5, 0.4])
+
+    def coarse_keys(x):  # the depth-8 boxes (64 x 64 grid) holding the points
+        return np.asarray(grid.key(jnp.asarray(x), 8))
+
+    boxes, errors = None, []
+    for depth in (12, 16):
+        boxes = relative_attractor(
+            henon, grid, depth, QuasiMonteCarlo(128), start=boxes, progress=False
+        )
+        T = transition_matrix(henon, boxes, QuasiMonteCarlo(256), progress=False)
+        # a covering made with test points leaks a little: no exactly closed class
+        assert attractors(T) == [] and 0 < T.escape.mean() < 0.05
+        assert len(attractors(T, max_escape=0.01)) == 1
+        mu = invariant_measure(T)
+        keys = np.concatenate([coarse_keys(orbit), coarse_keys(boxes.centers())])
+        _, where = np.unique(keys, return_inverse=True)
+        freq = np.bincount(where[: len(orbit)], minlength=where.max() + 1) / len(orbit)
+        ulam = np.bincount(where[len(orbit) :], mu, minlength=where.max() + 1)
+        errors.append(np.abs(ulam - freq).sum())
+    # Ulam's measure smears mass across the stable direction by about a box: it converges
+    # to the natural measure, slowly (0.18 at depth 12, 0.09 at 16 on depth-8 boxes)
+    assert errors[1] < errors[0] and errors[1] < 0.12
+
+
+def test_periodic_class_measure():
+    # rotation by half the circle: every box is in a 2-cycle, eigenvalues +1 and -1
+    grid = BoxGrid([0.0], [1.0], periodic=[True])
+    boxes = BoxSet.full(grid, 9)
+    T = transition_matrix(lambda x: x + 0.5, boxes, 4, progress=False)
+    atts = attractors(T)
+    assert len(atts) == 256 and all(len(a) == 2 for a in atts)
+    np.testing.assert_allclose(invariant_measure(T, atts[3])[atts[3]], [0.5, 0.5])
+    np.testing.assert_allclose(invariant_measure(T), 1.0 / 512)  # uniform, all basins equal
+
+
+def test_large_irreducible_class_uses_sparse_eigensolver():
+    # doubling map on the circle: Ulam matrix of 1024 boxes, invariant measure uniform
+    grid = BoxGrid([0.0], [1.0], periodic=[True])
+    boxes = BoxSet.full(grid, 10)
+    T = transition_matrix(lambda x: 2.0 * x, boxes, UniformGrid(4), progress=False)
+    assert len(attractors(T)) == 1
+    np.testing.assert_allclose(invariant_measure(T), 1.0 / 1024, rtol=1e-8)
+
+
+def test_transfer_round_trip_and_validation(tmp_path):
+    boxes = BoxSet.full(UNIT, 5)
+    T = transition_matrix(logistic, boxes, MonteCarlo(50, seed=9), progress=False)
+    save_transfer(tmp_path / "T", T, meta={"r": 4.0})
+    U = load_transfer(tmp_path / "T")
+    assert U.boxes == T.boxes and U.points == T.points
+    assert (U.counts != T.counts).nnz == 0
+    np.testing.assert_array_equal(U.n_points, T.n_points)
+    np.testing.assert_array_equal(U.escape, T.escape)
+    with pytest.raises(ValueError, match="do not fit"):
+        TransferOperator(boxes, sp.csr_matrix((3, 3)), np.ones(3))
+    with pytest.raises(ValueError, match="row sums"):
+        TransferOperator(boxes, 5 * sp.identity(32), np.ones(32))
+    with pytest.raises(ValueError, match="overlap"):
+        basins(T, [np.array([0, 1]), np.array([1])])
+
+
+def test_pipeline_throughput_reports_rates():
+    boxes = BoxSet.full(UNIT, 8)
+    r = pipeline_throughput(logistic, boxes, 64, repeats=1)
+    assert r["n_points"] == 256 * 64
+    assert r["pipeline_points_per_s"] > 0 and r["map_points_per_s"] > 0

@@ -1,0 +1,193 @@
+"""Results that last: box collections and transfer operators on disk.
+
+Each result is a pair of files with a common stem:
+
+- ``<stem>.npz``: the arrays, plus ``header``, a JSON string holding the format name and
+  version, the domain (lower, upper, periodic), the depth, the test-point strategy, the
+  package version and a free ``meta`` dict (for the model's parameters);
+- ``<stem>.json``: the same header, indented, for people and tools that read JSON.
+
+The ``.npz`` is authoritative: loading reads the header inside it, so a result stays
+self-contained if the sidecar is lost. Both files are written to temporary names and
+renamed into place, so an interrupted write never leaves a half-written result (which
+matters for checkpoints).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from vibrojax.boxes import BoxGrid, BoxSet, PointStrategy, strategy_from_dict
+
+if TYPE_CHECKING:  # transfer imports setoriented, which imports this module
+    from vibrojax.transfer import TransferOperator
+
+__all__ = [
+    "BOXES_FORMAT",
+    "TRANSFER_FORMAT",
+    "load_boxes",
+    "load_header",
+    "load_transfer",
+    "result_paths",
+    "save_boxes",
+    "save_transfer",
+]
+
+BOXES_FORMAT = "vibrojax.boxes"
+TRANSFER_FORMAT = "vibrojax.transfer"
+FORMAT_VERSION = 1
+
+PathLike = str | os.PathLike
+
+
+def result_paths(path: PathLike) -> tuple[Path, Path]:
+    """The ``(.npz, .json)`` pair for ``path`` (with or without the ``.npz`` suffix)."""
+    p = Path(path)
+    stem = p.with_suffix("") if p.suffix == ".npz" else p
+    return stem.with_name(stem.name + ".npz"), stem.with_name(stem.name + ".json")
+
+
+def _package_version() -> str:
+    import vibrojax  # lazily: vibrojax/__init__ may import this module
+
+    return str(getattr(vibrojax, "__version__", "0.1.0"))
+
+
+def _header(
+    fmt: str, boxes: BoxSet, points: PointStrategy | None, meta: dict[str, Any] | None
+) -> dict[str, Any]:
+    if meta is not None and not isinstance(meta, dict):
+        raise ValueError(f"meta must be a dict, got {type(meta).__name__}")
+    header = {
+        "format": fmt,
+        "format_version": FORMAT_VERSION,
+        "domain": boxes.grid.to_dict(),
+        "depth": boxes.depth,
+        "n_boxes": len(boxes),
+        "points": None if points is None else points.to_dict(),
+        "vibrojax_version": _package_version(),
+        "meta": meta or {},
+    }
+    try:
+        json.dumps(header)
+    except TypeError as e:
+        raise ValueError(f"meta must be JSON-serialisable: {e}") from None
+    return header
+
+
+def _write(path: PathLike, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> Path:
+    npz, sidecar = result_paths(path)
+    npz.parent.mkdir(parents=True, exist_ok=True)
+    tmp_npz = npz.with_name(npz.name + ".tmp")
+    tmp_json = sidecar.with_name(sidecar.name + ".tmp")
+    with open(tmp_npz, "wb") as fh:
+        np.savez(fh, header=np.array(json.dumps(header)), **arrays)
+    tmp_json.write_text(json.dumps(header, indent=2) + "\n")
+    os.replace(tmp_npz, npz)
+    os.replace(tmp_json, sidecar)
+    return npz
+
+
+def _read(path: PathLike, fmt: str | None) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Header and arrays of a result file; ``fmt=None`` accepts any vibrojax format."""
+    npz, _ = result_paths(path)
+    if not npz.exists():
+        raise FileNotFoundError(f"no such result file: {npz}")
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        header = json.loads(str(arrays.pop("header")))
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as e:
+        raise ValueError(f"{npz} is not a vibrojax result file ({e})") from None
+    found = header.get("format") if isinstance(header, dict) else None
+    expected = (BOXES_FORMAT, TRANSFER_FORMAT) if fmt is None else (fmt,)
+    if found not in expected:
+        raise ValueError(f"{npz} holds format {found!r}, expected one of {expected}")
+    if header.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{npz} has format version {header.get('format_version')!r}, "
+            f"this vibrojax reads version {FORMAT_VERSION}"
+        )
+    return header, arrays
+
+
+def _boxes_from(header: dict[str, Any], arrays: dict[str, np.ndarray], path: Path) -> BoxSet:
+    try:
+        boxes = BoxSet(BoxGrid.from_dict(header["domain"]), header["depth"], arrays["keys"])
+    except KeyError as e:
+        raise ValueError(f"{path} lacks the entry {e}") from None
+    if len(boxes) != header.get("n_boxes"):
+        raise ValueError(f"{path}: header says {header.get('n_boxes')} boxes, found {len(boxes)}")
+    return boxes
+
+
+def load_header(path: PathLike) -> dict[str, Any]:
+    """The header (domain, depth, strategy, version, ``meta``) of a saved result."""
+    return _read(path, None)[0]
+
+
+def save_boxes(
+    path: PathLike,
+    boxset: BoxSet,
+    meta: dict[str, Any] | None = None,
+    *,
+    points: PointStrategy | None = None,
+) -> Path:
+    """Write ``boxset`` to ``<stem>.npz`` + ``<stem>.json``; returns the ``.npz`` path.
+
+    ``points`` records the test-point strategy that produced the boxes; ``meta`` is any
+    JSON-serialisable dict (the model's parameters, say).
+    """
+    if not isinstance(boxset, BoxSet):
+        raise ValueError(f"expected a BoxSet, got {type(boxset).__name__}")
+    return _write(path, _header(BOXES_FORMAT, boxset, points, meta), {"keys": boxset.keys})
+
+
+def load_boxes(path: PathLike) -> BoxSet:
+    """Read a box collection written by :func:`save_boxes`."""
+    header, arrays = _read(path, BOXES_FORMAT)
+    return _boxes_from(header, arrays, result_paths(path)[0])
+
+
+def save_transfer(path: PathLike, T: TransferOperator, meta: dict[str, Any] | None = None) -> Path:
+    """Write a transfer operator (its boxes, raw counts and points per box)."""
+    from vibrojax.transfer import TransferOperator
+
+    if not isinstance(T, TransferOperator):
+        raise ValueError(f"expected a TransferOperator, got {type(T).__name__}")
+    c = T.counts
+    arrays = {
+        "keys": T.boxes.keys,
+        "n_points": T.n_points,
+        "counts_data": c.data,
+        "counts_indices": c.indices,
+        "counts_indptr": c.indptr,
+    }
+    return _write(path, _header(TRANSFER_FORMAT, T.boxes, T.points, meta), arrays)
+
+
+def load_transfer(path: PathLike) -> TransferOperator:
+    """Read a transfer operator written by :func:`save_transfer`."""
+    from vibrojax.transfer import TransferOperator
+
+    header, arrays = _read(path, TRANSFER_FORMAT)
+    npz = result_paths(path)[0]
+    boxes = _boxes_from(header, arrays, npz)
+    n = len(boxes)
+    try:
+        counts = sp.csr_matrix(
+            (arrays["counts_data"], arrays["counts_indices"], arrays["counts_indptr"]),
+            shape=(n, n),
+        )
+        n_points = arrays["n_points"]
+    except KeyError as e:
+        raise ValueError(f"{npz} lacks the entry {e}") from None
+    points = None if header.get("points") is None else strategy_from_dict(header["points"])
+    return TransferOperator(boxes, counts, n_points, points)

@@ -1,0 +1,465 @@
+"""Transfer operators on box collections: Ulam matrices, invariant measures, attractors,
+basins and escape from transient sets.
+
+Ulam's method discretises the transfer (Perron-Frobenius) operator of a map ``T``
+(Eq. (36)) on a box collection ``B_1..B_N`` (e.g. a covering of the relative attractor,
+Eqs. (37)-(38)) by the transition probabilities
+
+    P_ij = m(B_i  intersect  T^{-1} B_j) / m(B_i),
+
+estimated with ``k`` test points per box: ``C_ij`` points of box ``i`` map into box ``j``.
+Points whose image leaves the collection (outside the domain, not a box of the
+collection, or non-finite) are *escaped*; they are counted, never renormalised away
+silently:
+
+- ``counts`` ``C`` (sparse, integer) and ``n_points`` ``k_i`` are the raw data;
+- ``escape_i = 1 - sum_j C_ij / k_i``;
+- ``substochastic = C_ij / k_i`` (rows sum to ``1 - escape_i``);
+- ``matrix = C_ij / sum_j C_ij``: row-stochastic over the kept mass (rows with no kept
+  mass are zero).
+
+A measure is a row vector: ``mu_{t+1} = mu_t P``.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from functools import cached_property
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from jax import lax
+from scipy.sparse.csgraph import connected_components
+from tqdm.auto import tqdm
+
+from vibrojax.boxes import BoxSet, PointStrategy
+from vibrojax.setoriented import DEFAULT_CHUNK, BoxMap, Map, lookup, lookup_table
+
+__all__ = [
+    "TransferOperator",
+    "attractors",
+    "basin_fractions",
+    "basins",
+    "conditionally_invariant_measure",
+    "density",
+    "escape_rate",
+    "invariant_measure",
+    "mean_lifetime",
+    "pipeline_throughput",
+    "transition_matrix",
+]
+
+#: invariant_measure warns when its quasi-stationary measure loses more than this per step.
+QUASI_WARN = 0.01
+#: Eigenproblems up to this size are solved densely (ARPACK needs N >= 3 anyway).
+DENSE_MAX = 256
+
+
+class TransferOperator:
+    """Ulam transition data of a map on a box collection.
+
+    Args:
+        boxes: the collection ``B_1..B_N``.
+        counts: ``(N, N)`` sparse integer matrix, ``C_ij`` = test points of box ``i``
+            whose image lies in box ``j``.
+        n_points: ``(N,)`` test points per box.
+        points: the test-point strategy used (for provenance), or None.
+    """
+
+    def __init__(
+        self,
+        boxes: BoxSet,
+        counts: sp.spmatrix,
+        n_points: np.ndarray,
+        points: PointStrategy | None = None,
+    ) -> None:
+        n = len(boxes)
+        counts = sp.csr_matrix(counts, dtype=np.int64)
+        n_points = np.asarray(n_points, dtype=np.int64)
+        if counts.shape != (n, n) or n_points.shape != (n,):
+            raise ValueError(
+                f"counts {counts.shape} and n_points {n_points.shape} do not fit {n} boxes"
+            )
+        counts.sum_duplicates()
+        kept = np.asarray(counts.sum(axis=1)).ravel()
+        if (counts.data < 0).any() or np.any(kept > n_points) or np.any(n_points < 1):
+            raise ValueError("need counts >= 0, n_points >= 1 and row sums <= n_points")
+        self.boxes = boxes
+        self.counts = counts
+        self.n_points = n_points
+        self.points = points
+        self.kept = kept
+
+    def __len__(self) -> int:
+        return len(self.boxes)
+
+    def __repr__(self) -> str:
+        return f"TransferOperator({len(self)} boxes, {self.counts.nnz} transitions)"
+
+    @cached_property
+    def escape(self) -> np.ndarray:
+        """Fraction ``(N,)`` of each box's test points whose image left the collection."""
+        return 1.0 - self.kept / self.n_points
+
+    @cached_property
+    def matrix(self) -> sp.csr_matrix:
+        """Row-stochastic Ulam matrix over the kept mass, ``C_ij / sum_j C_ij`` (CSR)."""
+        scale = np.divide(1.0, self.kept, out=np.zeros(len(self)), where=self.kept > 0)
+        return sp.csr_matrix(sp.diags(scale) @ self.counts)
+
+    @cached_property
+    def substochastic(self) -> sp.csr_matrix:
+        """Sub-stochastic Ulam matrix ``C_ij / k_i``; row ``i`` sums to ``1 - escape_i``."""
+        return sp.csr_matrix(sp.diags(1.0 / self.n_points) @ self.counts)
+
+
+@jax.jit
+def _row_counts(table: jax.Array, tk: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Per box row of image keys ``tk`` ``(B, k)``: sorted target positions in ``table``
+    (``table.size`` for escaped points) and, at the first slot of each run of equal
+    targets, the run length (0 elsewhere)."""
+    pos, found = lookup(table, tk)
+    s = jnp.sort(jnp.where(found, pos, table.size), axis=1)
+    k = s.shape[1]
+    first = jnp.concatenate([jnp.ones_like(s[:, :1], bool), s[:, 1:] != s[:, :-1]], axis=1)
+    slot = jnp.arange(k)
+    next_first = lax.cummin(jnp.where(first, slot, k), axis=1, reverse=True)
+    run_end = jnp.concatenate([next_first[:, 1:], jnp.full_like(s[:, :1], k)], axis=1)
+    return s, jnp.where(first, run_end - slot, 0)
+
+
+def transition_matrix(
+    f: Map,
+    boxes: BoxSet,
+    points: int | PointStrategy,
+    *,
+    chunk: int = DEFAULT_CHUNK,
+    progress: bool = True,
+) -> TransferOperator:
+    """Ulam transition counts of ``f`` on ``boxes`` from ``points`` test points per box.
+
+    Test points stream through the device in chunks (see :class:`BoxMap`); per box the
+    image keys are located in the collection and run-length counted on the device, and
+    the (source, target, count) triples are assembled into a CSR matrix on the host.
+    """
+    boxmap = BoxMap(f, boxes.grid, points, chunk=chunk)
+    n = len(boxes)
+    table = lookup_table(boxes) if n else None
+    rows, cols, vals = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    with tqdm(total=n, desc="transition matrix", unit="box", disable=not progress) as bar:
+        for start, m, tk in boxmap.image_chunks(boxes):
+            s, c = (np.asarray(a)[:m] for a in _row_counts(table, tk))
+            keep = (c > 0) & (s < n)
+            r, _ = np.nonzero(keep)
+            rows.append(start + r)
+            cols.append(s[keep].astype(np.int64))
+            vals.append(c[keep].astype(np.int64))
+            bar.update(m)
+    counts = sp.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
+    )
+    return TransferOperator(boxes, counts, np.full(n, boxmap.k), boxmap.points)
+
+
+# ----------------------------------------------------------------------------- spectra
+
+
+def _perron(A: sp.csr_matrix) -> tuple[float, np.ndarray]:
+    """Perron root ``lambda`` and left Perron vector ``v >= 0``, ``sum v = 1``, of a
+    non-negative square matrix: ``v A = lambda v``.
+
+    Small matrices are solved densely. Otherwise ARPACK finds the eigenvalue of largest
+    modulus of the lazy matrix ``(I + A) / 2``: for ``|mu| <= lambda``,
+    ``|1 + mu| < 1 + lambda`` unless ``mu = lambda``, so this is ``(1 + lambda) / 2``
+    even when ``A`` is periodic (e.g. has eigenvalues ``-lambda``).
+    """
+    n = A.shape[0]
+    if n <= DENSE_MAX:
+        w, V = np.linalg.eig(A.toarray().T)
+        i = int(np.argmax(w.real))
+        lam, v = float(w[i].real), V[:, i].real
+    else:
+        lazy = (sp.identity(n, format="csr") + A.T.tocsr()) * 0.5
+        w, V = spla.eigs(lazy, k=1, which="LM", v0=np.ones(n))
+        lam, v = float(2.0 * w[0].real - 1.0), V[:, 0].real
+    v = np.clip(v * np.sign(v.sum()), 0.0, None)
+    v = v / v.sum()
+    residual = np.abs(A.T @ v - lam * v).sum()
+    if residual > 1e-8:
+        raise RuntimeError(f"Perron vector did not converge (residual {residual:.2e})")
+    return lam, v
+
+
+def _as_index(a: Sequence[int] | np.ndarray, n: int) -> np.ndarray:
+    a = np.unique(np.asarray(a, dtype=np.int64))
+    if a.size == 0 or a[0] < 0 or a[-1] >= n:
+        raise ValueError(f"an attractor must be a non-empty index array into {n} boxes")
+    return a
+
+
+def _classes(T: TransferOperator) -> tuple[int, np.ndarray, np.ndarray]:
+    """Strongly connected classes of the box graph (edge ``i -> j`` iff ``C_ij > 0``):
+    their number, each box's class label, and per class whether it has an edge to
+    another class."""
+    n_cls, label = connected_components(T.counts, directed=True, connection="strong")
+    c = T.counts.tocoo()
+    exits = np.zeros(n_cls, dtype=bool)
+    exits[label[c.row[label[c.row] != label[c.col]]]] = True
+    return n_cls, label, exits
+
+
+def _members(label: np.ndarray, which: np.ndarray) -> list[np.ndarray]:
+    """Index arrays of the classes ``which``, ordered by their first box."""
+    order = np.argsort(label, kind="stable")
+    bounds = np.searchsorted(label[order], np.arange(label.max() + 2))
+    classes = [order[bounds[a] : bounds[a + 1]] for a in np.flatnonzero(which)]
+    return sorted(classes, key=lambda a: int(a[0]))
+
+
+def attractors(T: TransferOperator, max_escape: float = 0.0) -> list[np.ndarray]:
+    """Closed classes of the box graph: the box approximations of the attractors.
+
+    A closed class is a strongly connected class of the graph (edge ``i -> j`` iff
+    ``C_ij > 0``, scipy.sparse.csgraph) with no edge to another class and no escaped
+    mass; a class that loses mass is transient (a chaotic saddle, say).
+
+    When the collection is a covering computed with test points, a true attractor's
+    class may leak a little, through images landing in boxes that the covering missed
+    or in dead-end boxes at its fringe. ``max_escape > 0`` also accepts a class that
+    loses at most that fraction of its mass per step, ``1 - lambda`` with ``lambda`` the
+    Perron root of the sub-stochastic matrix ``Q = C / k`` restricted to the class.
+    Returns sorted index arrays into ``T.boxes``, ordered by their first box.
+    """
+    if not 0.0 <= max_escape < 1.0:
+        raise ValueError(f"max_escape must be in [0, 1), got {max_escape}")
+    if len(T) == 0:
+        return []
+    n_cls, label, exits = _classes(T)
+    leaks = np.zeros(n_cls, dtype=bool)
+    leaks[label[T.kept < T.n_points]] = True
+    closed = ~exits & ~leaks
+    if max_escape > 0.0:
+        Q = T.substochastic
+        # lambda <= the largest row sum within the class: most classes fail that bound
+        c = Q.tocoo()
+        same = label[c.row] == label[c.col]
+        inner = np.bincount(c.row[same], weights=c.data[same], minlength=len(T))
+        bound = np.zeros(n_cls)
+        np.maximum.at(bound, label, inner)
+        for a in _members(label, ~closed & (bound >= 1.0 - max_escape)):
+            closed[label[a[0]]] = 1.0 - _perron(Q[a][:, a])[0] <= max_escape
+    return _members(label, closed)
+
+
+def _absorption(M: sp.csr_matrix, classes: Sequence[np.ndarray]) -> np.ndarray:
+    """Probabilities ``(N, A)`` that the chain with sub-stochastic matrix ``M`` started in
+    box ``i`` is eventually absorbed in class ``a``: one-hot on the classes, and on the
+    other boxes ``t`` the solution of ``(I - M_tt) h = M_t,a 1``."""
+    n = M.shape[0]
+    idx = [_as_index(a, n) for a in classes]
+    member = np.full(n, -1)
+    for a, ia in enumerate(idx):
+        if np.any(member[ia] >= 0):
+            raise ValueError("attractors overlap")
+        member[ia] = a
+    prob = np.zeros((n, len(idx)))
+    prob[member >= 0, member[member >= 0]] = 1.0
+    t = np.flatnonzero(member < 0)
+    if t.size and idx:
+        Mt = M[t]
+        R = (Mt @ sp.csr_matrix(prob)).toarray()
+        A = sp.identity(t.size, format="csc") - Mt[:, t].tocsc()
+        h = np.asarray(spla.spsolve(A, R)).reshape(t.size, len(idx))
+        if not np.all(np.isfinite(h)):
+            raise ValueError("I - M_tt is singular: a closed class is missing from the list")
+        prob[t] = h
+    return prob
+
+
+def basins(T: TransferOperator, atts: Sequence[np.ndarray]) -> np.ndarray:
+    """Absorption probabilities ``(N, A)``: ``prob[i, a]`` = probability that the chain
+    started in box ``i`` ends in attractor ``a``.
+
+    With ``Q = C / k`` the sub-stochastic matrix, transient boxes ``t`` (in no attractor)
+    and ``R[t, a] = sum_{j in a} Q_tj``, the probabilities solve
+
+        (I - Q_tt) h = R        (sparse LU, scipy.sparse.linalg.spsolve);
+
+    ``I - Q_tt`` is non-singular when ``atts`` holds every closed class
+    (:func:`attractors`), for then every class of transient boxes leaks. Rows of
+    attractor boxes are one-hot. Escaped mass is absorbed nowhere, so a row sums to the
+    probability of never escaping (``< 1`` where mass escapes).
+    """
+    return _absorption(T.substochastic, atts)
+
+
+def invariant_measure(
+    T: TransferOperator, attractor: Sequence[int] | np.ndarray | None = None
+) -> np.ndarray:
+    """Invariant measure ``mu = mu P`` of the row-stochastic Ulam matrix ``P``
+    (``T.matrix``), ``(N,)`` summing to 1.
+
+    ``P`` is normalised over the kept mass, so escape (``T.escape``) is renormalised
+    away here: right for a covering whose small leak is sampling error, wrong for an
+    open system (check ``T.escape``; see :func:`conditionally_invariant_measure`).
+
+    The stationary distributions of ``P`` are the convex combinations of those of the
+    closed classes of its graph (transient boxes carry no mass). Each class measure is
+    the left Perron vector of the (irreducible, stochastic) restriction of ``P`` to the
+    class (``_perron``). With ``attractor`` (an index array, e.g. from
+    :func:`attractors`) the measure of that class is returned. Otherwise, with a single
+    closed class, its (unique) measure; with several, the long-time distribution of the
+    chain started from the uniform (Lebesgue) measure on the boxes: the class measures
+    weighted by the volume fractions absorbed into each class, renormalised.
+
+    When mass leaves the given class, or no class is closed (mass reaches dead-end boxes
+    whose test points all left the collection, as at the fringe of a covering), the
+    result is the left Perron vector of the restriction of ``P`` (to the class, or to all
+    boxes): the quasi-stationary measure, ``mu P = lambda mu`` with ``lambda < 1``. A
+    RuntimeWarning is issued if ``1 - lambda > 0.01``, a loss above 1 % per step.
+    """
+    n = len(T)
+    if n == 0:
+        raise ValueError("no boxes")
+    if attractor is not None:
+        return _class_measure(T, _as_index(attractor, n))
+    n_cls, label, exits = _classes(T)
+    dead = np.zeros(n_cls, dtype=bool)
+    dead[label[T.kept == 0]] = True
+    classes = _members(label, ~exits & ~dead)
+    if not classes:
+        return _class_measure(T, np.arange(n))
+    if len(classes) == 1:
+        return _class_measure(T, classes[0])
+    w = basin_fractions(_absorption(T.matrix, classes), T.boxes)
+    mu = sum(wa * _class_measure(T, a) for wa, a in zip(w, classes, strict=True))
+    return mu / mu.sum()
+
+
+def _class_measure(T: TransferOperator, idx: np.ndarray) -> np.ndarray:
+    """Left Perron vector of ``P`` restricted to the boxes ``idx``, zero elsewhere;
+    warns when it is only quasi-stationary with a loss above ``QUASI_WARN`` per step."""
+    lam, v = _perron(T.matrix[idx][:, idx])
+    if lam < 1.0 - QUASI_WARN:
+        warnings.warn(
+            f"no closed class: the measure is quasi-stationary, the Ulam matrix loses a "
+            f"fraction {1 - lam:.3g} of its mass per step",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    mu = np.zeros(len(T))
+    mu[idx] = v
+    return mu
+
+
+def density(measure: TransferOperator | np.ndarray, boxes: BoxSet | None = None) -> np.ndarray:
+    """Per-box density ``mu_i / m(B_i)`` of a measure (or of ``invariant_measure(T)``
+    when given a TransferOperator), for plotting against ``boxes.centers()``."""
+    if isinstance(measure, TransferOperator):
+        boxes = measure.boxes if boxes is None else boxes
+        measure = invariant_measure(measure)
+    if boxes is None:
+        raise ValueError("boxes are needed to turn a measure into a density")
+    mu = np.asarray(measure, dtype=np.float64)
+    if mu.shape != (len(boxes),):
+        raise ValueError(f"measure has shape {mu.shape}, expected ({len(boxes)},)")
+    return mu / boxes.box_volume
+
+
+def basin_fractions(prob: np.ndarray, boxes: BoxSet) -> np.ndarray:
+    """Volume fractions ``(A,)`` of the collection attracted to each attractor:
+    ``sum_i m(B_i) prob[i, a] / sum_i m(B_i)`` (all boxes of a BoxSet have one volume)."""
+    prob = np.asarray(prob, dtype=np.float64)
+    if prob.ndim != 2 or prob.shape[0] != len(boxes):
+        raise ValueError(f"prob has shape {prob.shape}, expected ({len(boxes)}, A)")
+    return prob.mean(axis=0)
+
+
+def _transient_spectrum(
+    T: TransferOperator, atts: Sequence[np.ndarray] | None
+) -> tuple[float, np.ndarray]:
+    """Perron root and (full-length) left Perron vector of ``Q`` on the transient boxes."""
+    n = len(T)
+    atts = attractors(T) if atts is None else atts
+    transient = np.ones(n, dtype=bool)
+    for a in atts:
+        transient[_as_index(a, n)] = False
+    t = np.flatnonzero(transient)
+    if t.size == 0:
+        raise ValueError("no transient boxes: every box lies in an attractor")
+    lam, v = _perron(T.substochastic[t][:, t])
+    nu = np.zeros(n)
+    nu[t] = v
+    return lam, nu
+
+
+def escape_rate(T: TransferOperator, atts: Sequence[np.ndarray] | None = None) -> float:
+    """Escape rate ``kappa = -log lambda`` from the transient boxes.
+
+    ``lambda`` is the leading eigenvalue of the sub-stochastic matrix ``Q = C / k``
+    restricted to the boxes in no attractor (``atts``, default :func:`attractors`):
+    the surviving mass decays like ``lambda^t`` (a transient chaotic saddle, say).
+    """
+    lam, _ = _transient_spectrum(T, atts)
+    return float(-np.log(lam)) if lam > 0 else float("inf")
+
+
+def mean_lifetime(T: TransferOperator, atts: Sequence[np.ndarray] | None = None) -> float:
+    """Mean number of steps before escape, ``sum_t lambda^t = 1 / (1 - lambda)``, under
+    the conditionally invariant measure (see :func:`escape_rate`)."""
+    lam, _ = _transient_spectrum(T, atts)
+    return float(1.0 / (1.0 - lam)) if lam < 1 else float("inf")
+
+
+def conditionally_invariant_measure(
+    T: TransferOperator, atts: Sequence[np.ndarray] | None = None
+) -> np.ndarray:
+    """Conditionally invariant measure ``nu Q = lambda nu`` on the transient boxes,
+    ``(N,)`` summing to 1, zero on attractor boxes (see :func:`escape_rate`)."""
+    return _transient_spectrum(T, atts)[1]
+
+
+# --------------------------------------------------------------------------- throughput
+
+
+def pipeline_throughput(
+    f: Map,
+    boxes: BoxSet,
+    points: int | PointStrategy,
+    repeats: int = 3,
+    *,
+    chunk: int = DEFAULT_CHUNK,
+) -> dict[str, float]:
+    """Test points per second of :func:`transition_matrix` (map, key lookup, counting and
+    assembly) and of the bare ``jit(vmap(f))`` on one chunk of the same test points.
+
+    Both are the best of ``repeats`` timed runs after a compiling warm-up run.
+    """
+    boxmap = BoxMap(f, boxes.grid, points, chunk=chunk)
+    n_points = len(boxes) * boxmap.k
+
+    def best(run: Callable[[], object]) -> float:
+        run()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            run()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    t_pipe = best(lambda: transition_matrix(f, boxes, points, chunk=chunk, progress=False))
+    x = jnp.asarray(boxmap.points(boxes.select(np.arange(min(len(boxes), boxmap.batch)))))
+    x = x.reshape(-1, boxes.grid.ndim)
+    fv = jax.jit(jax.vmap(f))
+    t_map = best(lambda: fv(x).block_until_ready())
+    return {
+        "pipeline_points_per_s": n_points / t_pipe,
+        "map_points_per_s": x.shape[0] / t_map,
+        "n_points": float(n_points),
+        "n_devices": float(boxmap.n_devices),
+    }

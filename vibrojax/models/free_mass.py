@@ -346,15 +346,22 @@ def _iterate(k: _Consts, c: _Carry) -> _Carry:
     c2 = _by_kind(c.kind, k.c2)
     amp = _by_kind(c.kind, k.amp)
     one = _opaque_one(c.iters)
-    h = materialize(safe_step, (c.g0, c.g1, c2, amp, c.cph, c.sph), one)
-    # ``zeno`` holds a step certified earlier: a leg's first step, or a Zeno tail.
-    forced = c.zeno > 0
-    converged = (h <= 16.0 * k.eps * c.s) & ~forced
-    h = jnp.where(forced, c.zeno, h)
-    at_end = h >= c.rem
-    h = jnp.where(converged, 0.0, jnp.minimum(h, c.rem))
-    trig = materialize(shift_trig, (h,), one)
-    g0, g1, cph, sph = taylor_shift(c.g0, c.g1, c2, amp, c.cph, c.sph, h, trig)
+
+    def step(g0, g1, c2, amp, cph, sph, zeno, s, rem):
+        h = safe_step(g0, g1, c2, amp, cph, sph)
+        # ``zeno`` holds a step certified earlier: a leg's first step, or a Zeno tail.
+        forced = zeno > 0
+        converged = (h <= 16.0 * k.eps * s) & ~forced
+        h = jnp.where(forced, zeno, h)
+        at_end = h >= rem
+        return jnp.where(converged, 0.0, jnp.minimum(h, rem)), converged, at_end, forced
+
+    # Each stage is computed once into buffers (see events.materialize): XLA's CPU
+    # fusion would otherwise recompute it inside each of the carry's outputs.
+    h, converged, at_end, forced = materialize(
+        step, (c.g0, c.g1, c2, amp, c.cph, c.sph, c.zeno, c.s, c.rem), one)
+    g0, g1, cph, sph = materialize(
+        lambda *a: taylor_shift(*a, shift_trig(a[-1])), (c.g0, c.g1, c2, amp, c.cph, c.sph, h), one)
     ph = jnp.mod(c.ph + h, TWO_PI)
     s = c.s + h
     rem = c.rem - h
@@ -371,8 +378,10 @@ def _iterate(k: _Consts, c: _Carry) -> _Carry:
     hw = w * w / (2.0 * k.eps_g)
     t_rest = jnp.where(k.a2 < 1.0, 2.0 * w / (k.eps_g * jnp.where(k.a2 < 1.0, 1.0 - k.a2, 1.0)),
                        jnp.inf)
-    hz = materialize(safe_step, (U0 - hw, U1, k.c2[1], k.A, cph, sph), one)
-    close = bounce & ((hz >= t_rest) | (w <= 0)) & (U0 - hw >= 0)
+    close = materialize(
+        lambda U0, U1, cph, sph, bounce: bounce & (U0 - hw >= 0) & (
+            (safe_step(U0 - hw, U1, k.c2[1], k.A, cph, sph) >= t_rest) | (w <= 0)),
+        (U0, U1, cph, sph, bounce), one)
     hits = c.hits + bounce.astype(jnp.int32)
     imp = imp + jnp.where(bounce, (1.0 + k.a2) * vin, 0.0)
     eng = c.eng + jnp.where(bounce, 0.5 * (1.0 - k.a2 * k.a2) * vin * vin, 0.0)

@@ -1,0 +1,183 @@
+"""Benchmarks (``scripts/bench``): speed against accuracy of the impact map.
+
+For float64 and float32 and a few iteration budgets, maps a batch of about a
+million states spread over the region the attractor occupies, and measures maps
+per second and the error against a float64 high-budget reference: impact time
+(relative to the flight time), next state, and the fraction of lanes whose
+contact sequence (status, deflector-impact count) differs. Also a profile of
+where the time goes (setup, certified iterations, retry tiers, finish).
+
+Prints a table and writes results/bench/impact_map.{md,json}. Tests never assert
+timings; numbers are for the machine the bench ran on (printed in the header).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .models.free_mass import (  # noqa: E402
+    DEFAULT_RETRY,
+    FreeMassDrill,
+    Status,
+    _consts,
+    _init,
+    _run,
+    impact_map,
+)
+
+
+def attractor_region_states(n: int, seed: int = 0, model: FreeMassDrill | None = None):
+    """n valid post-impact states spread over the region the chaotic set occupies:
+    phase uniform, x in (0, 4 mm], ẋ in ±0.3 m/s, ball 0–3 m/s slower than the plunger."""
+    model = model or FreeMassDrill()
+    rng = np.random.default_rng(seed)
+    u0, w = float(model.u0), float(model.u0) * float(model.omega)
+    ph = rng.uniform(0, 2 * np.pi, n)
+    x = rng.uniform(0, 4e-3, n)
+    xd = rng.uniform(-0.3, 0.3, n)
+    yd = xd + w * np.sin(ph) - rng.uniform(0, 3, n)
+    x = np.maximum(x, u0 * np.cos(ph) + 1e-9)
+    return np.stack([ph, x, xd, yd], -1)
+
+
+def _time(fn, *args, repeats=3):
+    jax.block_until_ready(fn(*args))
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def _errors(z, info, zr, ir, omega):
+    st, sr = np.asarray(info.status), np.asarray(ir.status)
+    same = (st == sr) & (np.asarray(info.deflector_hits) == np.asarray(ir.deflector_hits))
+    ok = same & (sr != Status.INVALID)
+    T, Tr = np.asarray(info.flight_time, np.float64), np.asarray(ir.flight_time)
+    rel_t = np.abs(T - Tr)[ok] / np.maximum(Tr[ok], 1e-300)
+    z, zr = np.asarray(z, np.float64), np.asarray(zr)
+    dphi = np.abs((z[:, 0] - zr[:, 0] + np.pi) % (2 * np.pi) - np.pi)[ok]
+    dstate = np.max(np.abs(z[:, 1:] - zr[:, 1:]) / (np.abs(zr[:, 1:]) + [1e-3, 1.0, 1.0]),
+                    axis=1)[ok]
+    return {
+        "seq_diff_frac": float(1 - same.mean()),
+        "budget_frac": float((st == Status.BUDGET).mean()),
+        "t_rel_max": float(rel_t.max()), "t_rel_median": float(np.median(rel_t)),
+        "t_rel_p999": float(np.quantile(rel_t, 0.999)),
+        "phase_abs_max": float(dphi.max()), "state_rel_max": float(dstate.max()),
+    }
+
+
+def bench_impact_map(n: int = 2**20, budgets=(8, 12, 16, 24), repeats: int = 3):
+    model = FreeMassDrill()
+    z64 = jnp.asarray(attractor_region_states(n))
+    ref = impact_map(model, z64, budget=4096, retry=())
+    omega = float(model.omega)
+    rows = []
+    for dtype in (jnp.float64, jnp.float32):
+        z = z64.astype(dtype)
+        for b in budgets:
+            f = jax.jit(lambda z, b=b: impact_map(model, z, budget=b))
+            dt = _time(f, z, repeats=repeats)
+            zn, info = f(z)
+            it = np.asarray(info.iterations)
+            row = {"dtype": jnp.dtype(dtype).name, "budget": b, "retry": str(DEFAULT_RETRY),
+                   "n": n, "seconds": dt, "maps_per_s": n / dt,
+                   "mean_iterations": float(it.mean()),
+                   "within_budget": float((it <= b).mean())}
+            row.update(_errors(zn, info, *ref, omega))
+            rows.append(row)
+            print(_fmt_row(row), flush=True)
+    return rows
+
+
+def profile(n: int = 2**20, budget: int = 12):
+    """Seconds spent in setup, the certified iterations, retries and the finish."""
+    model = FreeMassDrill()
+    z = jnp.asarray(attractor_region_states(n))
+    k = _consts(model, z.dtype)
+    ell, _, vel = model.scales()
+    zd = jnp.stack([z[:, 0], z[:, 1] / ell, z[:, 2] / vel, z[:, 3] / vel], axis=-1)
+    t_init = _time(jax.jit(lambda zd: _init(k, zd)[0]), zd)
+    t_loop = _time(jax.jit(lambda zd: _run(k, _init(k, zd)[0], budget)), zd) - t_init
+    t_full = _time(jax.jit(lambda z: impact_map(model, z, budget=budget)), z)
+    t_noretry = _time(jax.jit(lambda z: impact_map(model, z, budget=budget, retry=())), z)
+    return {"n": n, "budget": budget, "setup_s": t_init, "iterations_s": t_loop,
+            "ns_per_lane_iteration": t_loop / (n * budget) * 1e9,
+            "retry_s": t_full - t_noretry, "finish_s": t_noretry - t_init - t_loop,
+            "total_s": t_full}
+
+
+def _fmt_row(r):
+    return (f"| {r['dtype']:7s} | {r['budget']:6d} | {r['maps_per_s'] / 1e6:8.3f} | "
+            f"{r['mean_iterations']:6.2f} | {r['within_budget']:7.4f} | {r['t_rel_max']:9.2e} | "
+            f"{r['t_rel_median']:9.2e} | {r['phase_abs_max']:9.2e} | {r['state_rel_max']:9.2e} | "
+            f"{r['seq_diff_frac']:8.2e} | {r['budget_frac']:8.1e} |")
+
+
+HEADER = ("| dtype   | budget | Mmaps/s  | iters  | in bud. | t rel max | t rel med | "
+          "phase max | state max | seq diff | BUDGET   |\n"
+          "|---------|--------|----------|--------|---------|-----------|-----------|"
+          "-----------|-----------|----------|----------|")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description="vibrojax benchmarks")
+    ap.add_argument("--n", type=int, default=2**20, help="states per batch")
+    ap.add_argument("--budgets", default="8,12,16,24")
+    ap.add_argument("--out", default="results/bench")
+    ap.add_argument("--skip-pipeline", action="store_true")
+    args = ap.parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, " \
+              f"jax {jax.__version__} on {jax.devices()[0].platform}"
+    print(f"impact map: {args.n} states, machine: {machine}")
+    print("errors against float64 with budget 4096 (no retry); t rel: |Δt|/flight time")
+    print(HEADER)
+    rows = bench_impact_map(args.n, tuple(int(b) for b in args.budgets.split(",")))
+    prof = profile(args.n)
+    print("\nprofile (float64, budget 12):", json.dumps(prof, indent=1))
+    result = {"machine": machine, "impact_map": rows, "profile": prof}
+    if not args.skip_pipeline:
+        try:
+            from .transfer import pipeline_throughput  # noqa: F401
+            result["pipeline"] = _pipeline()
+            print("\npipeline:", json.dumps(result["pipeline"], indent=1))
+        except Exception as exc:  # the engine's bench is optional here
+            print(f"pipeline bench skipped: {exc!r}")
+    with open(f"{args.out}/impact_map.json", "w") as fh:
+        json.dump(result, fh, indent=1)
+    with open(f"{args.out}/impact_map.md", "w") as fh:
+        fh.write(f"machine: {machine}\n\n{HEADER}\n" + "\n".join(_fmt_row(r) for r in rows) + "\n")
+        fh.write("\nprofile (float64, budget 12): " + json.dumps(prof) + "\n")
+    print(f"\nwritten: {args.out}/impact_map.md, {args.out}/impact_map.json")
+
+
+def _pipeline():
+    """Whole-pipeline throughput on the drill (transition matrix incl. lookup/counting)."""
+    from .transfer import pipeline_throughput
+    from .boxes import BoxGrid, BoxSet
+    from .models.free_mass import drill_map
+
+    model = FreeMassDrill()
+    f = drill_map(model)
+    grid = BoxGrid([0.0, 0.0, -0.4, -3.5], [2 * np.pi, 5e-3, 0.4, 1.5],
+                   periodic=[True, False, False, False])
+    boxes = BoxSet.full(grid, 12)
+    return pipeline_throughput(f, boxes, 256, 2)
+
+
+if __name__ == "__main__":
+    main()

@@ -86,8 +86,8 @@ def test_taylor_shift_small_steps_no_cancellation():
     exact = g1 * h + c2 * h**2 + amp * (np.cos(phi) * (1 - np.cos(h)) + np.sin(phi) * (np.sin(h) - h))
     # reference with mpmath
     import mpmath as mp
-    mp.mp.dps = 40
-    ex = mp.mpf(g1) * h + c2 * mp.mpf(h) ** 2 + amp * (mp.cos(phi) - mp.cos(phi + mp.mpf(h))
-                                                       - mp.mpf(h) * mp.sin(phi))
+    with mp.workdps(40):  # local: other tests' reference orbits depend on the global default
+        ex = mp.mpf(g1) * h + c2 * mp.mpf(h) ** 2 + amp * (mp.cos(phi) - mp.cos(phi + mp.mpf(h))
+                                                           - mp.mpf(h) * mp.sin(phi))
     assert abs(float(out[0]) - float(ex)) <= 1e-14 * abs(float(ex))
     assert np.isfinite(exact)

@@ -83,7 +83,10 @@ def _errors(z, info, zr, ir, omega):
 def bench_impact_map(n: int = 2**20, budgets=(8, 12, 16, 24), repeats: int = 3):
     model = FreeMassDrill()
     z64 = jnp.asarray(attractor_region_states(n))
-    ref = impact_map(model, z64, budget=4096, retry=())
+    # Reference: float64, a budget 4x the largest benched, and deep retry tiers.
+    ref = impact_map(model, z64, budget=48, retry=((1024, 1 / 8), (16384, 1 / 256)))
+    if np.any(np.asarray(ref[1].status) == Status.BUDGET):
+        raise RuntimeError("bench reference left lanes unresolved")
     omega = float(model.omega)
     rows = []
     for dtype in (jnp.float64, jnp.float32):
@@ -144,7 +147,7 @@ def main(argv=None):
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, " \
               f"jax {jax.__version__} on {jax.devices()[0].platform}"
     print(f"impact map: {args.n} states, machine: {machine}")
-    print("errors against float64 with budget 4096 (no retry); t rel: |Δt|/flight time")
+    print("errors against float64 with budget 48 and retry tiers to 16384; t rel: |Δt|/flight time")
     print(HEADER)
     rows = bench_impact_map(args.n, tuple(int(b) for b in args.budgets.split(",")))
     prof = profile(args.n)

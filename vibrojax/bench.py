@@ -80,7 +80,7 @@ def _errors(z, info, zr, ir, omega):
     }
 
 
-def bench_impact_map(n: int = 2**20, budgets=(8, 12, 16, 24), repeats: int = 3):
+def bench_impact_map(n: int = 2**20, budgets=(6, 8, 10, 16), repeats: int = 3):
     model = FreeMassDrill()
     z64 = jnp.asarray(attractor_region_states(n))
     # Reference: float64, a budget 4x the largest benched, and deep retry tiers.
@@ -96,17 +96,18 @@ def bench_impact_map(n: int = 2**20, budgets=(8, 12, 16, 24), repeats: int = 3):
             dt = _time(f, z, repeats=repeats)
             zn, info = f(z)
             it = np.asarray(info.iterations)
+            unfinished = np.asarray(impact_map(model, z, budget=b, retry=())[1].status)
             row = {"dtype": jnp.dtype(dtype).name, "budget": b, "retry": str(DEFAULT_RETRY),
                    "n": n, "seconds": dt, "maps_per_s": n / dt,
                    "mean_iterations": float(it.mean()),
-                   "within_budget": float((it <= b).mean())}
+                   "within_budget": float((unfinished != Status.BUDGET).mean())}
             row.update(_errors(zn, info, *ref, omega))
             rows.append(row)
             print(_fmt_row(row), flush=True)
     return rows
 
 
-def profile(n: int = 2**20, budget: int = 12):
+def profile(n: int = 2**20, budget: int = 10):
     """Seconds spent in setup, the certified iterations, retries and the finish."""
     model = FreeMassDrill()
     z = jnp.asarray(attractor_region_states(n))
@@ -139,7 +140,7 @@ HEADER = ("| dtype   | budget | Mmaps/s  | iters  | in bud. | t rel max | t rel 
 def main(argv=None):
     ap = argparse.ArgumentParser(description="vibrojax benchmarks")
     ap.add_argument("--n", type=int, default=2**20, help="states per batch")
-    ap.add_argument("--budgets", default="8,12,16,24")
+    ap.add_argument("--budgets", default="6,8,10,16")
     ap.add_argument("--out", default="results/bench")
     ap.add_argument("--skip-pipeline", action="store_true")
     args = ap.parse_args(argv)
@@ -151,7 +152,7 @@ def main(argv=None):
     print(HEADER)
     rows = bench_impact_map(args.n, tuple(int(b) for b in args.budgets.split(",")))
     prof = profile(args.n)
-    print("\nprofile (float64, budget 12):", json.dumps(prof, indent=1))
+    print("\nprofile (float64, budget 10):", json.dumps(prof, indent=1))
     result = {"machine": machine, "impact_map": rows, "profile": prof}
     if not args.skip_pipeline:
         try:
@@ -164,7 +165,7 @@ def main(argv=None):
         json.dump(result, fh, indent=1)
     with open(f"{args.out}/impact_map.md", "w") as fh:
         fh.write(f"machine: {machine}\n\n{HEADER}\n" + "\n".join(_fmt_row(r) for r in rows) + "\n")
-        fh.write("\nprofile (float64, budget 12): " + json.dumps(prof) + "\n")
+        fh.write("\nprofile (float64, budget 10): " + json.dumps(prof) + "\n")
     print(f"\nwritten: {args.out}/impact_map.md, {args.out}/impact_map.json")
 
 

@@ -354,7 +354,13 @@ def _iterate(k: _Consts, c: _Carry) -> _Carry:
         converged = (h <= 16.0 * k.eps * s) & ~forced
         h = jnp.where(forced, zeno, h)
         at_end = h >= rem
-        return jnp.where(converged, 0.0, jnp.minimum(h, rem)), converged, at_end, forced
+        # Near a simple root the quadratic step is Newton's from below: the root lies
+        # within L h²/|g1| beyond the new point. When that is below the tolerance the
+        # lane is done after this move (saves the confirming iteration).
+        lip = 2.0 * jnp.abs(c2) + amp
+        near = (~forced & ~converged & ~at_end & (g1 < 0)
+                & (lip * h * h <= -g1 * 16.0 * k.eps * (s + h)))
+        return jnp.where(converged, 0.0, jnp.minimum(h, rem)), converged | near, at_end, forced
 
     # Each stage is computed once into buffers (see events.materialize): XLA's CPU
     # fusion would otherwise recompute it inside each of the carry's outputs.
@@ -408,7 +414,13 @@ def _iterate(k: _Consts, c: _Carry) -> _Carry:
 
 
 def _run(k: _Consts, c: _Carry, n: int) -> _Carry:
-    return lax.fori_loop(0, n, lambda _, cc: _iterate(k, cc), c)
+    """At most n iterations; stops early once every lane is done (cheap for small
+    batches, as in `simulate`, and for the gathered retry buffers)."""
+    def cond(state):
+        i, cc = state
+        return (i < n) & jnp.any(~cc.done)
+
+    return lax.while_loop(cond, lambda st: (st[0] + 1, _iterate(k, st[1])), (0, c))[1]
 
 
 def _finish(k: _Consts, z, c: _Carry, valid, carry, pinch):
@@ -517,25 +529,37 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int):
     return (v_f, q_f, imp, eng, hits, sep, jnp.where(squeeze, 0.0, lam)), ok
 
 
-DEFAULT_RETRY = ((64, 1 / 16), (2048, 1 / 512))
+DEFAULT_RETRY = ((16, 1 / 8), (64, 1 / 64), (2048, 1 / 1024))
 
 
 def _retry(k: _Consts, c: _Carry, extra: int, m: int) -> _Carry:
-    """Give up to m unfinished lanes ``extra`` more iterations (gathered, so others don't pay)."""
+    """Give every unfinished lane up to ``extra`` more iterations, m lanes at a time.
 
-    def run(c):
-        idx = jnp.nonzero(~c.done, size=m, fill_value=0)[0]
+    The lanes are gathered into a buffer of m, so a batch whose slow lanes are few
+    (the usual case) pays one small round; a batch where many lanes are slow takes
+    as many rounds as it needs (each lane is tried once per tier).
+    """
+    n = c.done.shape[0]
+
+    def body(state):
+        r, c, tried = state
+        pending = ~c.done & ~tried
+        idx = jnp.nonzero(pending, size=m, fill_value=0)[0]
+        real = pending[idx]  # fill_value repeats lane 0: write back only real entries
         sub = _run(k, jax.tree_util.tree_map(lambda x: x[idx], c), extra)
-        # fill_value repeats lane 0: write back only lanes that really were unfinished.
-        real = ~c.done[idx]
-        return jax.tree_util.tree_map(
+        c = jax.tree_util.tree_map(
             lambda full, part: full.at[idx].set(jnp.where(real, part, full[idx])), c, sub)
+        return r + 1, c, tried.at[idx].set(tried[idx] | real)
 
-    return lax.cond(jnp.any(~c.done), run, lambda c: c, c)
+    def cond(state):
+        r, c, tried = state
+        return (r < -(-n // m)) & jnp.any(~c.done & ~tried)
+
+    return lax.while_loop(cond, body, (0, c, jnp.zeros(n, bool)))[1]
 
 
 @functools.partial(jax.jit, static_argnames=("budget", "retry"))
-def impact_map(model: FreeMassDrill, z, *, budget: int = 12,
+def impact_map(model: FreeMassDrill, z, *, budget: int = 10,
                retry: tuple = DEFAULT_RETRY):
     """One step of the impact map (Eq. 27): the state after the next ball–plunger contact.
 
@@ -544,9 +568,9 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 12,
         z: array (..., 4) of (φ [rad], x [m], ẋ⁺ [m/s], ẏ⁺ [m/s]) just after a
             ball–plunger contact. float32 or float64; the result has the same dtype.
         budget: certified root-finder iterations for every lane.
-        retry: tiers ((iterations, fraction), ...): after the budget, up to
-            ceil(fraction · N) unfinished lanes of a batch of N (at least one) get
-            that many more iterations, gathered so that the others do not pay. The
+        retry: tiers ((iterations, fraction), ...): after the budget, every
+            unfinished lane gets that many more iterations, gathered ceil(fraction · N)
+            lanes at a time (at least one) so that the others do not pay. The
             fraction of the first tier also bounds the squeezed-ball pinches
             resolved per batch. Lanes still unfinished return status BUDGET with
             their input state.
@@ -594,7 +618,7 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 12,
     return zn, out
 
 
-def drill_map(model: FreeMassDrill, *, budget: int = 12, retry: tuple = DEFAULT_RETRY):
+def drill_map(model: FreeMassDrill, *, budget: int = 10, retry: tuple = DEFAULT_RETRY):
     """The impact map as a batched point map for the set-oriented engine.
 
     Returns f with f(Z) for Z of shape (B, 4) giving the images (B, 4); lanes the

@@ -15,7 +15,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import time_series  # noqa: E402
+import time_series
 
 
 def main(argv=None):
@@ -26,7 +26,7 @@ def main(argv=None):
     time_series.main([])
     if args.skip_attractor:
         return
-    import attractor  # noqa: E402
+    import attractor
     attractor.main(rest + ([] if args.depth is None else ["--depth", str(args.depth)]))
 
 

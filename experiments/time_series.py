@@ -25,14 +25,14 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import matplotlib  # noqa: E402
+import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-import vibrojax as vj  # noqa: E402
-from vibrojax import Status  # noqa: E402
+import vibrojax as vj
+from vibrojax import Status
 
 SEED_Z0 = (0.0, 1e-3, 0.0, -1e-3)
 

@@ -1,6 +1,5 @@
 """The certified root finder never skips a root (vibrojax.events)."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

@@ -59,7 +59,7 @@ def test_chatter_and_sticking_carry_release():
     orb = _check_orbit(m, SEED_Z0, 600)
     carried = orb.status == Status.CARRIED
     assert carried.any()
-    ph, x, xd, yd = orb.states[1:][carried].T
+    ph, _x, xd, yd = orb.states[1:][carried].T
     u0om = float(m.u0) * float(m.omega)
     np.testing.assert_allclose(xd + u0om * np.sin(ph) - yd, 0.0, atol=1e-12)  # r = 0
     np.testing.assert_allclose(float(m.u0) * float(m.omega) ** 2 * np.cos(ph), float(m.preload),
@@ -79,9 +79,9 @@ def test_rattling_to_rest_then_pinch():
 def test_pinch_outcomes_match_reference():
     for mu in (1.0, 10.0, 50.0, 200.0, 1e4, 1e6):
         for start in ((0.0, -1.0), (-1.0, -1.0)):
-            v, q, imp, eng, n, sep, ok = (np.asarray(x) for x in
+            v, q, imp, eng, _n, sep, ok = (np.asarray(x) for x in
                                          vj.pinch_outcome(mu, 0.9, 0.7, *start))
-            rv, rq, rimp, reng, rn, rsep = (float(x) for x in
+            rv, rq, rimp, reng, _rn, rsep = (float(x) for x in
                                             R.pinch_outcome(mu, 0.9, 0.7, start=start))
             assert bool(sep) == bool(rsep) and bool(ok)
             np.testing.assert_allclose([v, q], [rv, rq], atol=1e-12)
@@ -99,7 +99,7 @@ def test_u0_to_zero():
     orb = simulate(vj.FreeMassDrill(u0=0.0), SEED_Z0, n=500)
     assert orb.status[-1] == Status.STUCK
     assert np.all(np.isfinite(orb.states))
-    zn, info = vj.impact_map(vj.FreeMassDrill(u0=0.0), jnp.asarray(orb.states[-1:]))
+    _zn, info = vj.impact_map(vj.FreeMassDrill(u0=0.0), jnp.asarray(orb.states[-1:]))
     assert int(info.status[0]) == Status.STUCK and float(info.flight_time[0]) == 0.0
 
 
@@ -117,7 +117,7 @@ def test_grazing_arrival_bisection():
 
     def first(ydot):
         z = jnp.array([[1.0, 2e-4, -0.05, ydot]])
-        zn, info = vj.impact_map(m, z)
+        _zn, info = vj.impact_map(m, z)
         return int(info.deflector_hits[0]), info
 
     lo, hi = -0.05 + w * math.sin(1.0) - 2.0, -0.05 + w * math.sin(1.0) - 1e-4
@@ -147,7 +147,7 @@ def test_float32_orbit_finite_and_statistics():
     m = vj.FreeMassDrill()
     z = np.asarray(simulate(m, SEED_Z0, n=300).states)
     z32, i32 = vj.impact_map(m, jnp.asarray(z, jnp.float32))
-    z64, i64 = vj.impact_map(m, jnp.asarray(z))
+    _z64, i64 = vj.impact_map(m, jnp.asarray(z))
     assert z32.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(z32)))
     s32, s64 = np.asarray(i32.status), np.asarray(i64.status)
     assert not np.any(s32 == Status.INVALID)

@@ -24,8 +24,8 @@ def orbit(model):
 
 # --- parameters -------------------------------------------------------------------------
 def test_defaults_are_the_seed_example(model):
-    assert model.to_dict() == dict(u0=10e-6, frequency=20e3, mass_ratio=200.0, alpha1=0.9,
-                                   alpha2=0.7, preload=10.0, gravity=9.81)
+    assert model.to_dict() == {"u0": 10e-6, "frequency": 20e3, "mass_ratio": 200.0,
+                               "alpha1": 0.9, "alpha2": 0.7, "preload": 10.0, "gravity": 9.81}
 
 
 @pytest.mark.parametrize("field,value", [
@@ -68,7 +68,7 @@ def test_restitution_and_momentum_at_plunger_impacts(model, orbit):
     T = np.asarray(info.flight_time)
     ok = np.isin(st, [Status.OK, Status.GRAZING, Status.STICKING])
     assert ok.sum() > 100
-    ph, x, xd, yd = Z[1:].T
+    ph, _x, xd, yd = Z[1:].T
     p_after = xd + model.u0 * model.omega * np.sin(ph)
     # restitution: relative velocity after = α1 · approach speed
     np.testing.assert_allclose((p_after - yd)[ok], a1 * np.asarray(info.impact_speed)[ok],
@@ -139,7 +139,7 @@ def test_jit_vmap_and_batch_agree(model):
 
 def test_float32_works_and_is_close(model):
     z = _random_states(2000, seed=3)
-    z64, i64 = vj.impact_map(model, jnp.asarray(z))
+    _z64, i64 = vj.impact_map(model, jnp.asarray(z))
     z32, i32 = vj.impact_map(model, jnp.asarray(z, jnp.float32))
     assert z32.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(z32)))
     same = np.asarray(i64.status) == np.asarray(i32.status)

@@ -23,10 +23,10 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
 
-from .models.free_mass import (  # noqa: E402
+from .models.free_mass import (
     DEFAULT_RETRY,
     FreeMassDrill,
     Status,
@@ -76,7 +76,8 @@ def _errors(z, info, zr, ir, omega):
         "budget_frac": float((st == Status.BUDGET).mean()),
         "t_rel_max": float(rel_t.max()), "t_rel_median": float(np.median(rel_t)),
         "t_rel_p999": float(np.quantile(rel_t, 0.999)),
-        "phase_abs_max": float(dphi.max()), "state_rel_max": float(dstate.max()),
+        "phase_abs_max": float(dphi.max()), "phase_abs_p99": float(np.quantile(dphi, 0.99)),
+        "state_rel_max": float(dstate.max()),
     }
 
 
@@ -127,14 +128,15 @@ def profile(n: int = 2**20, budget: int = 10):
 def _fmt_row(r):
     return (f"| {r['dtype']:7s} | {r['budget']:6d} | {r['maps_per_s'] / 1e6:8.3f} | "
             f"{r['mean_iterations']:6.2f} | {r['within_budget']:7.4f} | {r['t_rel_max']:9.2e} | "
-            f"{r['t_rel_median']:9.2e} | {r['phase_abs_max']:9.2e} | {r['state_rel_max']:9.2e} | "
+            f"{r['t_rel_median']:9.2e} | {r['t_rel_p999']:9.2e} | {r['phase_abs_p99']:9.2e} | "
+            f"{r['phase_abs_max']:9.2e} | {r['state_rel_max']:9.2e} | "
             f"{r['seq_diff_frac']:8.2e} | {r['budget_frac']:8.1e} |")
 
 
 HEADER = ("| dtype   | budget | Mmaps/s  | iters  | in bud. | t rel max | t rel med | "
-          "phase max | state max | seq diff | BUDGET   |\n"
+          "t rel p999 | phase p99 | phase max | state max | seq diff | BUDGET   |\n"
           "|---------|--------|----------|--------|---------|-----------|-----------|"
-          "-----------|-----------|----------|----------|")
+          "-----------|-----------|-----------|-----------|----------|----------|")
 
 
 def main(argv=None):
@@ -159,7 +161,7 @@ def main(argv=None):
             from .transfer import pipeline_throughput  # noqa: F401
             result["pipeline"] = _pipeline()
             print("\npipeline:", json.dumps(result["pipeline"], indent=1))
-        except Exception as exc:  # the engine's bench is optional here
+        except (ImportError, AttributeError, TypeError) as exc:  # engine bench optional
             print(f"pipeline bench skipped: {exc!r}")
     with open(f"{args.out}/impact_map.json", "w") as fh:
         json.dump(result, fh, indent=1)
@@ -171,9 +173,9 @@ def main(argv=None):
 
 def _pipeline():
     """Whole-pipeline throughput on the drill (transition matrix incl. lookup/counting)."""
-    from .transfer import pipeline_throughput
     from .boxes import BoxGrid, BoxSet
     from .models.free_mass import drill_map
+    from .transfer import pipeline_throughput
 
     model = FreeMassDrill()
     f = drill_map(model)

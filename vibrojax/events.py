@@ -36,8 +36,13 @@ import jax.numpy as jnp
 from jax import lax
 
 __all__ = [
-    "first_positive_root", "safe_step", "contact_step", "taylor_shift", "shift_trig", "sin_minus_x",
+    "contact_step",
+    "first_positive_root",
     "materialize",
+    "safe_step",
+    "shift_trig",
+    "sin_minus_x",
+    "taylor_shift",
 ]
 
 

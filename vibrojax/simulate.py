@@ -21,7 +21,7 @@ import numpy as np
 
 from .models.free_mass import FreeMassDrill, ImpactInfo, Status, impact_map
 
-__all__ = ["Orbit", "simulate", "reconstruct", "phase_of_time"]
+__all__ = ["Orbit", "phase_of_time", "reconstruct", "simulate"]
 
 TERMINAL = (int(Status.STUCK), int(Status.BUDGET), int(Status.INVALID))
 
@@ -126,7 +126,7 @@ def simulate(model: FreeMassDrill, z0, t0: float = 0.0, n: int | None = None,
                 stop = min(stop, over[0] + 1)
         stop = min(stop, limit - done)
         states.append(zs[:stop])
-        infos.append(jax.tree_util.tree_map(lambda x: x[:stop], info))
+        infos.append(jax.tree_util.tree_map(lambda x, k=stop: x[:k], info))
         times.append(tt[:stop])
         if bar is not None:
             bar.update(stop if t_end is None else float(tt[stop - 1] - t_last))

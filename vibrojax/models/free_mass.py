@@ -28,7 +28,13 @@ from jax import lax
 from ..events import contact_step, materialize, safe_step, shift_trig, taylor_shift
 
 __all__ = [
-    "FreeMassDrill", "Status", "ImpactInfo", "impact_map", "drill_map", "pinch_outcome", "STICK_TIME",
+    "STICK_TIME",
+    "FreeMassDrill",
+    "ImpactInfo",
+    "Status",
+    "drill_map",
+    "impact_map",
+    "pinch_outcome",
 ]
 
 TWO_PI = 2.0 * math.pi

@@ -163,3 +163,46 @@ def test_invalid_arguments():
         relative_attractor(henon, HENON_GRID, 4, 4, start=BoxSet.full(BoxGrid([0], [1]), 1))
     with pytest.raises(ValueError, match="seed_boxes"):
         unstable_set(henon, HENON_GRID, 6, BoxSet.full(HENON_GRID, 5), 4)
+
+
+def henon_batched(z):
+    """The Henon map on a batch ``(B, 2)``: the engine calls it without vmap."""
+    return jnp.stack([1.0 - 1.4 * z[:, 0] ** 2 + z[:, 1], 0.3 * z[:, 0]], axis=-1)
+
+
+henon_batched.batched = True
+
+
+def test_batched_map_gives_the_same_boxes_as_the_point_map():
+    from vibrojax.transfer import transition_matrix
+
+    pts = MonteCarlo(24, seed=3)
+    point = relative_attractor(henon, HENON_GRID, 14, pts, progress=False, chunk=5000)
+    batched = relative_attractor(henon_batched, HENON_GRID, 14, pts, progress=False, chunk=5000)
+    assert point == batched and len(point) > 1000
+    T = transition_matrix(henon, point, pts, progress=False, chunk=7000)
+    U = transition_matrix(henon_batched, point, pts, progress=False, chunk=7000)
+    assert (T.counts != U.counts).nnz == 0
+    # the batched map really gets (B, n) chunks, and small collections smaller batches
+    shapes = []
+
+    def spy(z):
+        shapes.append(z.shape)
+        return henon_batched(z)
+
+    spy.batched = True
+    bm = BoxMap(spy, HENON_GRID, pts, chunk=24 * 64 * 1024)
+    assert bm.batched and bm.batch == 65536
+    assert bm.batch_for(5) == 1024 and bm.batch_for(1025) == 8192 and bm.batch_for(8193) == 65536
+    assert BoxMap(spy, HENON_GRID, pts, chunk=24 * 640).batch_for(5) == 640  # too small
+    list(bm.image_chunks(BoxSet.full(HENON_GRID, 3)))
+    assert (1024 * 24, 2) in shapes
+
+
+def test_batched_map_shape_is_checked():
+    def bad(z):
+        return z[:, :1]
+
+    bad.batched = True
+    with pytest.raises(ValueError, match="batched map must map shape"):
+        BoxMap(bad, HENON_GRID, 4)

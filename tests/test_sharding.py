@@ -30,7 +30,21 @@ SCRIPT = textwrap.dedent(
     boxes = relative_attractor(henon, grid, 11, pts, progress=False, chunk=chunk)
     T = transition_matrix(henon, boxes, pts, progress=False, chunk=chunk)
     c = T.counts.tocoo()
-    np.savez(sys.argv[1], keys=boxes.keys, row=c.row, col=c.col, data=c.data)
+
+    # a batched map (each device gets its own rows) with a state-space constraint and
+    # observables: the same boxes, counts and box means
+    def hb(z):
+        y = jnp.stack([1.0 - 1.4 * z[:, 0] ** 2 + z[:, 1], 0.3 * z[:, 0]], axis=-1)
+        return y, z[:, :1] ** 2
+
+    hb.batched, hb.observables = True, ("x2",)
+    hb.admissible = lambda z: z[:, 1] > -0.3
+    bb = relative_attractor(hb, grid, 11, pts, progress=False, chunk=chunk)
+    U = transition_matrix(hb, bb, pts, progress=False, chunk=chunk)
+    u = U.counts.tocoo()
+    np.savez(sys.argv[1], keys=boxes.keys, row=c.row, col=c.col, data=c.data,
+             bkeys=bb.keys, brow=u.row, bcol=u.col, bdata=u.data, bn=U.n_points,
+             bx2=U.observables["x2"])
     """
 )
 
@@ -56,5 +70,6 @@ def test_one_and_two_devices_agree(tmp_path):
     one = run(tmp_path, 1)
     two = run(tmp_path, 2)
     assert one["keys"].size > 100 and one["data"].sum() > 0.95 * 20 * one["keys"].size
+    assert one["bkeys"].size > 100 and np.isfinite(one["bx2"]).mean() > 0.8
     for k in one:
         np.testing.assert_array_equal(one[k], two[k], err_msg=k)

@@ -210,3 +210,82 @@ def test_pipeline_throughput_reports_rates():
     r = pipeline_throughput(logistic, boxes, 64, repeats=1)
     assert r["n_points"] == 256 * 64
     assert r["pipeline_points_per_s"] > 0 and r["map_points_per_s"] > 0
+
+
+def _half_line(x):
+    """Identity on the state space [0.1, inf), NaN outside it (like the drill's map)."""
+    return jnp.where(x < 0.1, jnp.nan, x)
+
+
+def test_admissible_points_are_drawn_and_counted_inside_the_state_space():
+    import jax
+
+    from vibrojax.boxes import device_key_dtype
+    from vibrojax.setoriented import map_test_points
+
+    def f(z):
+        return _half_line(z)
+
+    f.batched = True
+    boxes = BoxSet.full(UNIT, 4)  # box 0 = [0, 1/16) outside, box 1 = [1/16, 1/8) cut
+    plain = transition_matrix(f, boxes, MonteCarlo(40), progress=False)
+    assert plain.escape[0] == 1.0 and 0.3 < plain.escape[1] < 0.9
+    f.admissible = lambda z: z[:, 0] >= 0.1
+    T = transition_matrix(f, boxes, MonteCarlo(40), progress=False)
+    np.testing.assert_array_equal(T.n_points, 40)  # box 0: nominal count, no image
+    assert T.escape[0] == 1.0 and np.all(T.escape[1:] == 0.0)
+    assert attractors(T) == [np.array([i]) for i in range(1, 16)]
+    # box 1's points come from its admissible part; interior boxes keep their Monte
+    # Carlo points exactly
+    dt = device_key_dtype()
+    args = (UNIT.shifts(4).astype(dt), UNIT.cells(4).astype(dt), UNIT.width(4),
+            np.asarray(4, dtype=dt))
+    x, inside = jax.jit(lambda k: map_test_points(f, UNIT, MonteCarlo(40), k, *args))(
+        jnp.asarray(boxes.keys, dtype=dt))
+    x, inside = np.asarray(x)[..., 0], np.asarray(inside)
+    assert not inside[0].any() and inside[1:].all()
+    assert np.all((x[1] >= 0.1) & (x[1] < 0.125))
+    np.testing.assert_array_equal(x[5:], MonteCarlo(40)(boxes)[5:, :, 0])
+
+
+def test_observables_are_averaged_per_box():
+    def f(z):
+        y = _half_line(z)
+        return y, jnp.concatenate([z, jnp.ones_like(z)], axis=1)
+
+    f.batched = True
+    f.admissible = lambda z: z[:, 0] >= 0.1
+    f.observables = ("x", "one")
+    boxes = BoxSet.full(UNIT, 5)
+    T = transition_matrix(f, boxes, QuasiMonteCarlo(64), progress=False)
+    c = boxes.centers()[:, 0]
+    assert np.isnan(T.observables["x"][:3]).all() and T.observed[:3].sum() == 0
+    assert 0.1 <= T.observables["x"][3] < 0.125  # the admissible part of [3/32, 4/32)
+    np.testing.assert_allclose(T.observables["x"][4:], c[4:], atol=0.2 / 32)
+    np.testing.assert_array_equal(T.observables["one"][4:], 1.0)
+    assert T.mean("one", np.ones(len(T))) == 1.0
+    with pytest.raises(ValueError, match="no observable"):
+        T.mean("y", np.ones(len(T)))
+
+
+def test_observables_survive_save_and_load(tmp_path):
+    def f(z):
+        return 0.5 * z, z ** 2
+
+    f.observables = ("x2",)
+    boxes = BoxSet.full(UNIT, 6)
+    T = transition_matrix(f, boxes, UniformGrid(8), progress=False)
+    save_transfer(tmp_path / "T", T)
+    U = load_transfer(tmp_path / "T")
+    np.testing.assert_array_equal(U.observables["x2"], T.observables["x2"])
+    np.testing.assert_array_equal(U.observed, T.observed)
+    np.testing.assert_allclose(T.observables["x2"], boxes.centers()[:, 0] ** 2, atol=1e-3)
+
+
+def test_pipeline_throughput_of_a_batched_map():
+    def f(z):
+        return 4.0 * z * (1.0 - z)
+
+    f.batched = True
+    r = pipeline_throughput(f, BoxSet.full(UNIT, 8), 64, repeats=1)
+    assert r["batched"] == 1.0 and r["n_points"] == 256 * 64 and r["ratio"] > 0

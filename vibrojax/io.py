@@ -4,7 +4,8 @@ Each result is a pair of files with a common stem:
 
 - ``<stem>.npz``: the arrays, plus ``header``, a JSON string holding the format name and
   version, the domain (lower, upper, periodic), the depth, the test-point strategy, the
-  package version and a free ``meta`` dict (for the model's parameters);
+  package version and a free ``meta`` dict (for the model's parameters); a transfer
+  operator with observables also lists their names (arrays ``observable_<i>``);
 - ``<stem>.json``: the same header, indented, for people and tools that read JSON.
 
 The ``.npz`` is authoritative: loading reads the header inside it, so a result stays
@@ -170,7 +171,14 @@ def save_transfer(path: PathLike, T: TransferOperator, meta: dict[str, Any] | No
         "counts_indices": c.indices,
         "counts_indptr": c.indptr,
     }
-    return _write(path, _header(TRANSFER_FORMAT, T.boxes, T.points, meta), arrays)
+    header = _header(TRANSFER_FORMAT, T.boxes, T.points, meta)
+    if T.observables:
+        header["observables"] = list(T.observables)
+        for i, v in enumerate(T.observables.values()):
+            arrays[f"observable_{i}"] = v
+        if T.observed is not None:
+            arrays["observed"] = T.observed
+    return _write(path, header, arrays)
 
 
 def load_transfer(path: PathLike) -> TransferOperator:
@@ -187,7 +195,9 @@ def load_transfer(path: PathLike) -> TransferOperator:
             shape=(n, n),
         )
         n_points = arrays["n_points"]
+        names = header.get("observables") or []
+        obs = {name: arrays[f"observable_{i}"] for i, name in enumerate(names)}
     except KeyError as e:
         raise ValueError(f"{npz} lacks the entry {e}") from None
     points = None if header.get("points") is None else strategy_from_dict(header["points"])
-    return TransferOperator(boxes, counts, n_points, points)
+    return TransferOperator(boxes, counts, n_points, points, obs, arrays.get("observed"))

@@ -10,10 +10,36 @@ covering ``Q^(i)`` (Eq. (38)), repeating
    ``B <- {b in B : b intersects T(union B)}``.
 
 The image of a box is represented by the images of test points (footnote 1 of the paper:
-forward images, no inverse map needed). The work is done by :class:`BoxMap`: it vmaps and
-jits ``f``, streams the test points through in chunks of bounded size, shards each chunk
-over all JAX devices, turns the images into box keys on the device and drops non-finite
-images and images outside the domain (key ``-1``).
+forward images, no inverse map needed). The work is done by :class:`BoxMap`: it jits ``f``
+(vmapped, unless ``f`` is a batched map, see below), streams the test points through in
+chunks of bounded size, shards each chunk over all JAX devices, turns the images into box
+keys on the device and drops non-finite images and images outside the domain (key ``-1``).
+
+Maps
+----
+A *point map* takes one state ``(n,)`` to its image ``(n,)``; the engine vmaps it. A
+*batched map* carries the attribute ``f.batched = True`` and takes a chunk of states
+``(B, n)`` to their images ``(B, n)``; the engine calls it directly on each device's
+rows of a chunk. That matters for maps whose cost is uneven across lanes (the drill's
+impact map gathers its few slow lanes into retry tiers; under ``vmap`` every lane would
+pay the largest budget). For a map that treats rows independently both give the same
+images; a batched map that does not (the drill's retry tiers have a capacity per call)
+may give results that depend on the chunk and device layout, in the lanes beyond that
+capacity.
+
+An optional ``f.admissible``, a batched predicate ``(B, n) -> (B,)`` bool, marks the
+states that belong to the state space (the drill: ball above the deflector, not moving
+into the plunger). Test points where it is false get the key ``INADMISSIBLE`` (``-2``):
+they have no image, and :func:`vibrojax.transfer.transition_matrix` does not count them
+among a box's test points, so boxes cut by the boundary of the state space do not look
+as if they lost mass. With Monte Carlo points a box's test points are drawn from its
+admissible part (``OVERSAMPLE``).
+
+An optional ``f.observables``, a tuple of ``m`` names, says that ``f`` returns
+``(images, values)`` with ``values`` of shape ``(B, m)`` (``(m,)`` for a point map):
+quantities of each step computed with the image (for the drill: impulse, flight time).
+:func:`vibrojax.transfer.transition_matrix` then also returns their mean over each
+box's admissible test points with finite values, from the same map evaluations.
 """
 
 from __future__ import annotations
@@ -33,6 +59,7 @@ from tqdm.auto import tqdm
 from vibrojax.boxes import (
     BoxGrid,
     BoxSet,
+    MonteCarlo,
     PointStrategy,
     as_strategy,
     check_device_depth,
@@ -42,9 +69,13 @@ from vibrojax.io import load_boxes, load_header, result_paths, save_boxes
 
 __all__ = [
     "DEFAULT_CHUNK",
+    "INADMISSIBLE",
     "BoxMap",
+    "is_batched",
     "lookup",
     "lookup_table",
+    "map_test_points",
+    "observables_of",
     "relative_attractor",
     "unstable_set",
 ]
@@ -52,19 +83,51 @@ __all__ = [
 #: Default number of test points evaluated per device call.
 DEFAULT_CHUNK = 2**18
 
+#: Key of a test point outside the state space (``f.admissible`` false); ``-1`` is an image
+#: outside the domain or non-finite.
+INADMISSIBLE = -2
+#: With ``f.admissible`` and Monte Carlo test points, each box's ``k`` test points are the
+#: first ``k`` admissible ones among ``OVERSAMPLE * k`` candidates (``f.oversample``
+#: overrides it; see :func:`map_test_points`), so boxes cut by the boundary of the state
+#: space keep ``k`` points where their admissible part is not too thin.
+OVERSAMPLE = 8
+#: Collections much smaller than a chunk run in smaller batches, in these fractions of
+#: the full batch (each size compiles once), if such a batch still holds at least
+#: ``MIN_CLASS_POINTS`` test points (below that a compilation costs more than it saves).
+BATCH_CLASSES = (64, 8)
+MIN_CLASS_POINTS = 2**14
+
 Map = Callable[[jax.Array], jax.Array]
 
 
+def is_batched(f: Map) -> bool:
+    """Whether ``f`` is a batched map ``(B, n) -> (B, n)`` (``f.batched`` true)."""
+    return bool(getattr(f, "batched", False))
+
+
+def observables_of(f: Map) -> tuple[str, ...]:
+    """Names of the per-step values ``f`` returns along with its images (``f.observables``;
+    empty for a plain map)."""
+    names = getattr(f, "observables", None) or ()
+    if isinstance(names, str) or not all(isinstance(a, str) for a in names):
+        raise ValueError(f"f.observables must be a tuple of names, got {names!r}")
+    return tuple(names)
+
+
 class BoxMap:
-    """A point map ``f: (n,) -> (n,)`` acting on boxes through test points.
+    """A map ``f`` acting on boxes through test points.
 
     Args:
-        f: jittable map of one state; the engine vmaps and jits it.
+        f: jittable map of one state ``(n,) -> (n,)`` (the engine vmaps and jits it), or
+            a batched map ``(B, n) -> (B, n)`` with ``f.batched = True`` (jitted and
+            called on each device's block of a chunk); optionally with
+            ``f.admissible`` (see the module docstring).
         grid: the box grid (domain) that images are looked up in.
         points: test-point strategy, or an int ``k`` for ``MonteCarlo(k)``.
         chunk: test points per device call (memory stays bounded by this); each call
             evaluates ``batch = ceil(chunk / k)`` whole boxes, rounded up to a multiple of
-            the device count.
+            the device count; collections of at most ``batch / 64`` (``batch / 8``) boxes
+            run in batches of that size instead (see ``BATCH_CLASSES``).
 
     A chunk of box keys is laid out on a 1-D mesh over ``jax.devices()``; every lane's
     result depends only on its box key, depth and test point, so results are identical
@@ -81,9 +144,27 @@ class BoxMap:
         if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
             raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
         n = grid.ndim
-        out = jax.eval_shape(f, jax.ShapeDtypeStruct((n,), jnp.result_type(float)))
-        if getattr(out, "shape", None) != (n,):
-            raise ValueError(f"f must map shape ({n},) to ({n},), it returns {out}")
+        self.batched = is_batched(f)
+        self.observables = observables_of(f)
+        fdt = jnp.result_type(float)
+        shape = (2, n) if self.batched else (n,)
+        out = jax.eval_shape(f, jax.ShapeDtypeStruct(shape, fdt))
+        kind = "a batched map" if self.batched else "f"
+        if self.observables:
+            vshape = shape[:-1] + (len(self.observables),)
+            if not (isinstance(out, tuple) and len(out) == 2 and out[1].shape == vshape):
+                raise ValueError(
+                    f"{kind} with observables {self.observables} must return (images, values "
+                    f"of shape {vshape}), it returns {out}"
+                )
+            out = out[0]
+        if getattr(out, "shape", None) != shape:
+            raise ValueError(f"{kind} must map shape {shape} to {shape}, it returns {out}")
+        self.admissible = getattr(f, "admissible", None)
+        if self.admissible is not None:
+            ok = jax.eval_shape(self.admissible, jax.ShapeDtypeStruct((2, n), fdt))
+            if getattr(ok, "shape", None) != (2,) or ok.dtype != jnp.bool_:
+                raise ValueError(f"f.admissible must map shape (2, {n}) to (2,) bool, got {ok}")
         self.f = f
         self.grid = grid
         self.points = as_strategy(points)
@@ -91,13 +172,32 @@ class BoxMap:
         devices = jax.devices()
         self.n_devices = len(devices)
         per_call = -(-int(chunk) // self.k)
-        self.batch = -(-per_call // self.n_devices) * self.n_devices
-        self._kernel = _compiled(f, grid, self.points)
-        self._sharding = NamedSharding(Mesh(np.array(devices), ("boxes",)), PartitionSpec("boxes"))
+        self.batch = self._round(per_call)
+        mesh = Mesh(np.array(devices), ("boxes",))
+        self._kernel = _compiled(f, grid, self.points, mesh)
+        self._sharding = NamedSharding(mesh, PartitionSpec("boxes"))
 
-    def image_chunks(self, boxes: BoxSet) -> Iterator[tuple[int, int, jax.Array]]:
-        """Yield ``(start, m, keys)``: the image keys ``(batch, k)`` (on the device) of the
-        test points of ``boxes.keys[start:start + m]``; rows ``>= m`` are padding (``-1``).
+    def _round(self, b: int) -> int:
+        return -(-b // self.n_devices) * self.n_devices
+
+    def batch_for(self, n_boxes: int) -> int:
+        """Boxes per device call for a collection of ``n_boxes``: the full ``batch``, or a
+        fixed fraction of it (``BATCH_CLASSES``) when the collection fits in one."""
+        b = self.batch
+        for frac in BATCH_CLASSES:
+            small = self._round(-(-self.batch // frac))
+            if n_boxes <= small < b and small * self.k >= MIN_CLASS_POINTS:
+                return small
+        return b
+
+    def image_chunks(
+        self, boxes: BoxSet
+    ) -> Iterator[tuple[int, int, jax.Array, jax.Array]]:
+        """Yield ``(start, m, keys, stats)``: the image keys ``(b, k)`` (on the device, ``b``
+        from :meth:`batch_for`) of the test points of ``boxes.keys[start:start + m]``; rows
+        ``>= m`` are padding (``-1``). ``stats`` ``(b, m_obs + 1)`` holds per box the sums
+        of the observables over the admissible test points with finite values, and their
+        number in the last column (``m_obs = len(self.observables)``).
 
         The next chunk is dispatched before the current one is handed out, so the device
         keeps working while the caller processes it.
@@ -113,7 +213,7 @@ class BoxMap:
             self.grid.width(d),
             np.asarray(d, dtype=dt),
         )
-        B = self.batch
+        B = self.batch_for(len(boxes))
         pending = None
         for start in range(0, len(boxes), B):
             part = boxes.keys[start : start + B]
@@ -128,7 +228,7 @@ class BoxMap:
             )
             if pending is not None:
                 yield pending
-            pending = (start, m, out)
+            pending = (start, m, *out)
         if pending is not None:
             yield pending
 
@@ -139,14 +239,14 @@ class BoxMap:
             return np.zeros(0, dtype=bool)
         table = lookup_table(boxes)
         hit = jnp.zeros(table.size, dtype=bool)
-        for _, _, tk in self.image_chunks(boxes):
+        for _, _, tk, _ in self.image_chunks(boxes):
             hit = _mark(hit, table, tk)
         return np.asarray(hit)[: len(boxes)]
 
     def image_keys(self, boxes: BoxSet) -> np.ndarray:
         """Sorted unique keys of all boxes hit by the images of ``boxes``."""
         parts = [np.zeros(0, dtype=np.int64)]
-        for _, _, tk in self.image_chunks(boxes):
+        for _, _, tk, _ in self.image_chunks(boxes):
             s = np.asarray(_sort(tk)).astype(np.int64)
             first = np.concatenate([[True], s[1:] != s[:-1]])
             parts.append(s[first & (s >= 0)])
@@ -180,39 +280,163 @@ def _image_keys(
     depth: jax.Array,
 ) -> jax.Array:
     """Keys ``(B, k)`` of the images of the test points of boxes ``keys`` (``-1``: none,
-    and for rows with ``valid`` false); the depth enters only through the arrays."""
+    and for rows with ``valid`` false; ``INADMISSIBLE`` for test points outside the state
+    space), and the per-box observable sums and counts (see ``BoxMap.image_chunks``);
+    the depth enters only through the arrays."""
     n = grid.ndim
+    x, inside = map_test_points(f, grid, points, keys, shifts, cells, width, depth)
+    xf = x.reshape(-1, n)
+    out = f(xf) if is_batched(f) else jax.vmap(f)(xf)
+    names = observables_of(f)
+    yf, vf = out if names else (out, jnp.zeros((xf.shape[0], 0), xf.dtype))
+    tk = grid.key_from_params(yf.reshape(x.shape), shifts, cells, width)
+    ok = valid[:, None] & jnp.ones(x.shape[:-1], dtype=bool)
+    if inside is not None:
+        tk = jnp.where(inside, tk, jnp.asarray(INADMISSIBLE, tk.dtype))
+        ok = ok & inside
+    tk = jnp.where(valid[:, None], tk, jnp.asarray(-1, tk.dtype))
+    v = vf.reshape(x.shape[:-1] + (len(names),))
+    use = ok & jnp.all(jnp.isfinite(v), axis=-1)
+    sums = jnp.sum(jnp.where(use[..., None], v, 0.0), axis=1)
+    stats = jnp.concatenate([sums, jnp.sum(use, axis=1)[:, None].astype(sums.dtype)], axis=1)
+    return tk, stats
+
+
+def map_test_points(
+    f: Map,
+    grid: BoxGrid,
+    points: PointStrategy,
+    keys: jax.Array,
+    shifts: jax.Array,
+    cells: jax.Array,
+    width: jax.Array,
+    depth: jax.Array,
+) -> tuple[jax.Array, jax.Array | None]:
+    """The test points ``(B, k, n)`` the engine maps for the boxes ``keys`` and whether
+    each is admissible (None without ``f.admissible``); jittable.
+
+    With ``f.admissible`` and a :class:`MonteCarlo` strategy they are the first ``k``
+    admissible points among the box's ``k`` Monte Carlo points followed by
+    ``(OVERSAMPLE - 1) k`` further candidates (:func:`extra_unit_points`); a box whose
+    ``k`` Monte Carlo points are all admissible keeps exactly those. A box with fewer
+    than ``k`` admissible candidates gets them and inadmissible padding."""
+    n = grid.ndim
+    admissible = getattr(f, "admissible", None)
+    over = int(getattr(f, "oversample", OVERSAMPLE))
+    x = box_test_points(grid, points, keys, shifts, cells, width, depth)
+    if admissible is None:
+        return x, None
+    if not (isinstance(points, MonteCarlo) and over > 1):
+        return x, admissible(x.reshape(-1, n)).reshape(x.shape[:-1])
+    k = points.k
+    u = extra_unit_points(keys, depth, (over - 1) * k, n, points.seed)
+    cand = jnp.concatenate([x, _place(grid, keys, shifts, cells, width, u)], axis=1)
+    good = admissible(cand.reshape(-1, n)).reshape(cand.shape[:-1])
+    # slot of each admissible candidate among the first k (slot k collects the rest)
+    rank = jnp.cumsum(good, axis=1) - 1
+    slot = jnp.where(good & (rank < k), rank, k)
+    rows = jnp.arange(cand.shape[0])[:, None]
+    col = jnp.broadcast_to(jnp.arange(cand.shape[1], dtype=jnp.int32), slot.shape)
+    pick = jnp.zeros((cand.shape[0], k + 1), jnp.int32).at[rows, slot].set(col)[:, :k]
+    filled = jnp.zeros((cand.shape[0], k + 1), bool).at[rows, slot].set(True)[:, :k]
+    return jnp.take_along_axis(cand, pick[..., None], axis=1), filled
+
+
+def _mix32(h: jax.Array) -> jax.Array:
+    """A 32-bit integer hash (the "lowbias32" finaliser)."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x7FEB352D)
+    h = h ^ (h >> 15)
+    h = h * jnp.uint32(0x846CA68B)
+    return h ^ (h >> 16)
+
+
+def extra_unit_points(keys: jax.Array, depth: jax.Array, m: int, n: int, seed: int = 0):
+    """``m`` further pseudo-random points ``(B, m, n)`` in ``[-1, 1)^n`` per box, from a
+    counter-based integer hash of (seed, depth, box key, index): cheap candidates for
+    drawing test points from the admissible part of a box. Like the Monte Carlo points
+    they depend only on the box and the depth (24-bit resolution per coordinate)."""
+    if keys.dtype == jnp.int64:
+        lo = (keys & 0xFFFFFFFF).astype(jnp.uint32)
+        hi = (keys >> 32).astype(jnp.uint32)
+    else:
+        lo, hi = keys.astype(jnp.uint32), jnp.zeros(keys.shape, jnp.uint32)
+    golden = jnp.uint32(0x9E3779B9)
+    h = _mix32(jnp.asarray(depth).astype(jnp.uint32) + jnp.uint32(seed) * golden + golden)
+    h = _mix32(h ^ _mix32(lo ^ golden))
+    h = _mix32(h ^ _mix32(hi + golden))
+    idx = jnp.arange(m * n, dtype=jnp.uint32)
+    bits = _mix32(h[:, None] + (idx[None, :] + jnp.uint32(1)) * golden)
     fdt = jnp.result_type(float)
-    u = points.unit_points(keys, depth, n)
+    u = (bits >> 8).astype(fdt) * (2.0 / 2**24) - 1.0
+    return u.reshape(keys.shape[0], m, n)
+
+
+def _place(grid: BoxGrid, keys, shifts, cells, width, u: jax.Array) -> jax.Array:
+    """Points ``centre + radius * u`` of the boxes ``keys`` for relative points ``u``."""
+    fdt = jnp.result_type(float)
     columns = []
-    for i in range(n):  # one column at a time, as in BoxGrid.key_from_params
+    for i in range(grid.ndim):  # one column at a time, as in BoxGrid.key_from_params
         j = ((keys >> shifts[i]) & (cells[i] - 1)).astype(fdt)
         centre = grid.lower[i] + (j + 0.5) * width[i]
         columns.append(centre[:, None] + 0.5 * width[i] * u[..., i])
-    x = jnp.stack(columns, axis=-1)
-    y = jax.vmap(f)(x.reshape(-1, n)).reshape(x.shape)
-    tk = grid.key_from_params(y, shifts, cells, width)
-    return jnp.where(valid[:, None], tk, jnp.asarray(-1, tk.dtype))
+    return jnp.stack(columns, axis=-1)
+
+
+def box_test_points(
+    grid: BoxGrid,
+    points: PointStrategy,
+    keys: jax.Array,
+    shifts: jax.Array,
+    cells: jax.Array,
+    width: jax.Array,
+    depth: jax.Array,
+) -> jax.Array:
+    """Test points ``(B, k, n)`` of the boxes ``keys`` (jittable; the depth enters through
+    the arrays, as in ``BoxGrid.key_from_params``)."""
+    u = points.unit_points(keys, depth, grid.ndim)
+    return _place(grid, keys, shifts, cells, width, u)
 
 
 _KERNELS: OrderedDict[tuple, tuple[Map, Callable]] = OrderedDict()
 _KERNELS_MAX = 16
 
 
-def _compiled(f: Map, grid: BoxGrid, points: PointStrategy) -> Callable:
+def _ident(v: object) -> object:
+    try:
+        hash(v)
+        return v
+    except TypeError:
+        return ("id", id(v))
+
+
+def _compiled(f: Map, grid: BoxGrid, points: PointStrategy, mesh: Mesh) -> Callable:
     """``jit(_image_keys)`` for ``(f, grid, points)``, from a small LRU cache.
 
-    ``f`` is part of the key if it is hashable (equal maps share a kernel), else its
-    identity is; the cache holds on to ``f``, so that identity is not reused meanwhile.
+    On several devices the kernel is a ``shard_map`` over the 1-D ``mesh``: each device
+    evaluates its own block of rows (boxes), so a batched map sees ``(B / D * k, n)``
+    states and no data moves between devices. ``f`` is part of the key if it is
+    hashable (equal maps share a kernel), else its identity is; the cache holds on to
+    ``f``, so that identity is not reused meanwhile.
     """
     try:
         hash(f)
         fkey: object = f
     except TypeError:
         fkey = ("id", id(f))
-    key = (fkey, grid, points)
+    # the attributes that change the kernel are part of the key (they may be set later)
+    attrs = tuple(
+        _ident(getattr(f, a, None)) for a in ("batched", "admissible", "observables", "oversample")
+    )
+    key = (fkey, attrs, grid, points, tuple(mesh.devices.flat))
     if key not in _KERNELS:
-        _KERNELS[key] = (f, jax.jit(partial(_image_keys, f, grid, points)))
+        kernel = partial(_image_keys, f, grid, points)
+        if mesh.size > 1:
+            row, rep = PartitionSpec("boxes"), PartitionSpec()
+            kernel = jax.shard_map(
+                kernel, mesh=mesh, in_specs=(row, row, rep, rep, rep, rep), out_specs=(row, row)
+            )
+        _KERNELS[key] = (f, jax.jit(kernel))
         if len(_KERNELS) > _KERNELS_MAX:
             _KERNELS.popitem(last=False)
     _KERNELS.move_to_end(key)

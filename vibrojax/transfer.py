@@ -34,11 +34,20 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from jax import lax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from scipy.sparse.csgraph import connected_components
 from tqdm.auto import tqdm
 
-from vibrojax.boxes import BoxSet, PointStrategy
-from vibrojax.setoriented import DEFAULT_CHUNK, BoxMap, Map, lookup, lookup_table
+from vibrojax.boxes import BoxSet, PointStrategy, device_key_dtype
+from vibrojax.setoriented import (
+    DEFAULT_CHUNK,
+    INADMISSIBLE,
+    BoxMap,
+    Map,
+    lookup,
+    lookup_table,
+    map_test_points,
+)
 
 __all__ = [
     "TransferOperator",
@@ -69,6 +78,10 @@ class TransferOperator:
             whose image lies in box ``j``.
         n_points: ``(N,)`` test points per box.
         points: the test-point strategy used (for provenance), or None.
+        observables: optional ``{name: (N,) array}``, per box the mean of a per-step
+            quantity over the box's test points (``f.observables``, see
+            :mod:`vibrojax.setoriented`); NaN for a box without a usable test point.
+        observed: ``(N,)`` number of test points behind those means.
     """
 
     def __init__(
@@ -77,6 +90,8 @@ class TransferOperator:
         counts: sp.spmatrix,
         n_points: np.ndarray,
         points: PointStrategy | None = None,
+        observables: dict[str, np.ndarray] | None = None,
+        observed: np.ndarray | None = None,
     ) -> None:
         n = len(boxes)
         counts = sp.csr_matrix(counts, dtype=np.int64)
@@ -94,6 +109,27 @@ class TransferOperator:
         self.n_points = n_points
         self.points = points
         self.kept = kept
+        self.observables = {}
+        for name, v in (observables or {}).items():
+            v = np.asarray(v, dtype=np.float64)
+            if v.shape != (n,):
+                raise ValueError(f"observable {name!r} has shape {v.shape}, expected ({n},)")
+            self.observables[str(name)] = v
+        self.observed = None if observed is None else np.asarray(observed, dtype=np.int64)
+        if self.observed is not None and self.observed.shape != (n,):
+            raise ValueError(f"observed has shape {self.observed.shape}, expected ({n},)")
+
+    def mean(self, name: str, measure: np.ndarray) -> float:
+        """Average ``sum_i measure_i * observables[name]_i / sum_i measure_i`` over the boxes
+        with a value (boxes without one are left out and the weights renormalised)."""
+        if name not in self.observables:
+            raise ValueError(f"no observable {name!r}; have {sorted(self.observables)}")
+        v = self.observables[name]
+        w = np.asarray(measure, dtype=np.float64)
+        if w.shape != v.shape:
+            raise ValueError(f"measure has shape {w.shape}, expected {v.shape}")
+        have = np.isfinite(v)
+        return float(np.sum(w[have] * v[have]) / np.sum(w[have]))
 
     def __len__(self) -> int:
         return len(self.boxes)
@@ -119,10 +155,17 @@ class TransferOperator:
 
 
 @jax.jit
-def _row_counts(table: jax.Array, tk: jax.Array) -> tuple[jax.Array, jax.Array]:
+def _row_counts(table: jax.Array, tk: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Per box row of image keys ``tk`` ``(B, k)``: sorted target positions in ``table``
-    (``table.size`` for escaped points) and, at the first slot of each run of equal
-    targets, the run length (0 elsewhere)."""
+    (``table.size`` for escaped points), at the first slot of each run of equal targets
+    the run length (0 elsewhere), and the number of test points outside the state space
+    (key ``INADMISSIBLE``; their slots hold ``table.size`` and count 0)."""
+    outside = jnp.sum(tk == INADMISSIBLE, axis=1)
+    s, c = _runs(table, tk)
+    return s, jnp.where(s < table.size, c, 0), outside
+
+
+def _runs(table: jax.Array, tk: jax.Array) -> tuple[jax.Array, jax.Array]:
     pos, found = lookup(table, tk)
     s = jnp.sort(jnp.where(found, pos, table.size), axis=1)
     k = s.shape[1]
@@ -146,24 +189,43 @@ def transition_matrix(
     Test points stream through the device in chunks (see :class:`BoxMap`); per box the
     image keys are located in the collection and run-length counted on the device, and
     the (source, target, count) triples are assembled into a CSR matrix on the host.
+
+    With ``f.admissible`` (see :mod:`vibrojax.setoriented`), ``n_points`` counts only a
+    box's test points inside the state space, so ``escape`` is the fraction of its
+    admissible points whose image left; a box with no admissible test point keeps the
+    nominal count and escapes entirely (its image is unknown). With ``f.observables``,
+    the result's ``observables`` hold their box means (``observed``: from how many
+    test points).
     """
     boxmap = BoxMap(f, boxes.grid, points, chunk=chunk)
     n = len(boxes)
     table = lookup_table(boxes) if n else None
     rows, cols, vals = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
+    n_points = np.full(n, boxmap.k, dtype=np.int64)
+    stats = np.zeros((n, len(boxmap.observables) + 1))
     with tqdm(total=n, desc="transition matrix", unit="box", disable=not progress) as bar:
-        for start, m, tk in boxmap.image_chunks(boxes):
-            s, c = (np.asarray(a)[:m] for a in _row_counts(table, tk))
-            keep = (c > 0) & (s < n)
+        for start, m, tk, st in boxmap.image_chunks(boxes):
+            if boxmap.observables:
+                stats[start : start + m] = np.asarray(st)[:m]
+            s, c, outside = (np.asarray(a)[:m] for a in _row_counts(table, tk))
+            keep = c > 0
             r, _ = np.nonzero(keep)
             rows.append(start + r)
             cols.append(s[keep].astype(np.int64))
             vals.append(c[keep].astype(np.int64))
+            inside = boxmap.k - outside
+            n_points[start : start + m] = np.where(inside > 0, inside, boxmap.k)
             bar.update(m)
     counts = sp.csr_matrix(
         (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
     )
-    return TransferOperator(boxes, counts, np.full(n, boxmap.k), boxmap.points)
+    if not boxmap.observables:
+        return TransferOperator(boxes, counts, n_points, boxmap.points)
+    observed = stats[:, -1].astype(np.int64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = stats[:, :-1] / np.where(observed > 0, observed, np.nan)[:, None]
+    obs = dict(zip(boxmap.observables, means.T, strict=True))
+    return TransferOperator(boxes, counts, n_points, boxmap.points, obs, observed)
 
 
 # ----------------------------------------------------------------------------- spectra
@@ -435,10 +497,14 @@ def pipeline_throughput(
     *,
     chunk: int = DEFAULT_CHUNK,
 ) -> dict[str, float]:
-    """Test points per second of :func:`transition_matrix` (map, key lookup, counting and
-    assembly) and of the bare ``jit(vmap(f))`` on one chunk of the same test points.
+    """Test points per second of :func:`transition_matrix` (test points, map, key lookup,
+    counting, transfer and assembly) and of the bare map on the same test points.
 
-    Both are the best of ``repeats`` timed runs after a compiling warm-up run.
+    The bare map is ``jit(f)`` for a batched map (``f.batched``), else ``jit(vmap(f))``,
+    called on exactly the chunks the pipeline evaluates (same boxes per call, same
+    padding), with the test points made beforehand and not timed; with several devices
+    each chunk is sharded over them as in the pipeline. Both rates are the best of
+    ``repeats`` timed runs after a compiling warm-up run; ``ratio`` is pipeline / map.
     """
     boxmap = BoxMap(f, boxes.grid, points, chunk=chunk)
     n_points = len(boxes) * boxmap.k
@@ -453,13 +519,40 @@ def pipeline_throughput(
         return min(times)
 
     t_pipe = best(lambda: transition_matrix(f, boxes, points, chunk=chunk, progress=False))
-    x = jnp.asarray(boxmap.points(boxes.select(np.arange(min(len(boxes), boxmap.batch)))))
-    x = x.reshape(-1, boxes.grid.ndim)
-    fv = jax.jit(jax.vmap(f))
-    t_map = best(lambda: fv(x).block_until_ready())
+    n = boxes.grid.ndim
+    b = boxmap.batch_for(len(boxes))
+    sharding = NamedSharding(Mesh(np.array(jax.devices()), ("points",)), PartitionSpec("points"))
+    dt = device_key_dtype()
+    d = boxes.depth
+    params = (boxes.grid.shifts(d).astype(dt), boxes.grid.cells(d).astype(dt),
+              boxes.grid.width(d), np.asarray(d, dtype=dt))
+    make = jax.jit(lambda keys, *p: map_test_points(f, boxes.grid, boxmap.points, keys, *p)[0])
+    chunks = []
+    for start in range(0, len(boxes), b):  # the pipeline's chunks: padding repeats a box
+        keys = np.full(b, boxes.keys[start], dtype=dt)
+        part = boxes.keys[start : start + b]
+        keys[: part.size] = part
+        x = make(jnp.asarray(keys), *params).reshape(-1, n)
+        chunks.append(jax.device_put(x, sharding).block_until_ready())
+    if boxmap.batched and boxmap.n_devices > 1:
+        row = PartitionSpec("points")
+        fv = jax.jit(jax.shard_map(f, mesh=sharding.mesh, in_specs=row, out_specs=row))
+    else:
+        fv = jax.jit(f if boxmap.batched else jax.vmap(f))
+
+    def bare() -> None:
+        jax.block_until_ready([fv(x) for x in chunks])
+
+    t_map = best(bare)
+    pipe, raw = n_points / t_pipe, n_points / t_map
     return {
-        "pipeline_points_per_s": n_points / t_pipe,
-        "map_points_per_s": x.shape[0] / t_map,
+        "pipeline_points_per_s": pipe,
+        "map_points_per_s": raw,
+        "ratio": pipe / raw,
         "n_points": float(n_points),
+        "n_boxes": float(len(boxes)),
+        "points_per_box": float(boxmap.k),
+        "boxes_per_call": float(b),
         "n_devices": float(boxmap.n_devices),
+        "batched": float(boxmap.batched),
     }

@@ -6,8 +6,8 @@ drilling measures. See README.md and docs/contact_rules.md.
 
 __version__ = "0.1.0"
 
-from .boxes import BoxGrid, BoxSet  # noqa: E402
-from .models import (  # noqa: E402
+from .boxes import BoxGrid, BoxSet
+from .models import (
     FreeMassDrill,
     ImpactInfo,
     Status,
@@ -15,9 +15,9 @@ from .models import (  # noqa: E402
     impact_map,
     pinch_outcome,
 )
-from .setoriented import relative_attractor, unstable_set  # noqa: E402
-from .simulate import Orbit, phase_of_time, reconstruct, simulate  # noqa: E402
-from .transfer import (  # noqa: E402
+from .setoriented import relative_attractor, unstable_set
+from .simulate import Orbit, phase_of_time, reconstruct, simulate
+from .transfer import (
     TransferOperator,
     attractors,
     basin_fractions,
@@ -31,9 +31,29 @@ from .transfer import (  # noqa: E402
 )
 
 __all__ = [
-    "__version__", "FreeMassDrill", "ImpactInfo", "Status", "drill_map", "impact_map",
-    "pinch_outcome", "Orbit", "simulate", "reconstruct", "phase_of_time", "BoxGrid", "BoxSet",
-    "relative_attractor", "unstable_set", "TransferOperator", "transition_matrix",
-    "invariant_measure", "attractors", "basins", "basin_fractions", "density", "escape_rate",
-    "mean_lifetime", "conditionally_invariant_measure",
+    "BoxGrid",
+    "BoxSet",
+    "FreeMassDrill",
+    "ImpactInfo",
+    "Orbit",
+    "Status",
+    "TransferOperator",
+    "__version__",
+    "attractors",
+    "basin_fractions",
+    "basins",
+    "conditionally_invariant_measure",
+    "density",
+    "drill_map",
+    "escape_rate",
+    "impact_map",
+    "invariant_measure",
+    "mean_lifetime",
+    "phase_of_time",
+    "pinch_outcome",
+    "reconstruct",
+    "relative_attractor",
+    "simulate",
+    "transition_matrix",
+    "unstable_set",
 ]

@@ -7,6 +7,7 @@ import pytest
 
 import vibrojax as vj
 from vibrojax import Status
+from vibrojax.bench import attractor_region_states
 from vibrojax.simulate import reconstruct, simulate
 
 SEED_Z0 = np.array([0.0, 1e-3, 0.0, -1e-3])
@@ -114,14 +115,7 @@ def test_non_penetration_on_fine_grid(model, orbit):
 
 # --- batching, jit, vmap, dtypes ------------------------------------------------------------
 def _random_states(n, seed=0):
-    rng = np.random.default_rng(seed)
-    u0, w = 10e-6, 2 * np.pi * 20e3 * 10e-6
-    ph = rng.uniform(0, 2 * np.pi, n)
-    x = rng.uniform(0, 3e-3, n)
-    xd = rng.uniform(-0.3, 0.3, n)
-    yd = xd + w * np.sin(ph) - rng.uniform(0, 3, n)
-    x = np.maximum(x, u0 * np.cos(ph) + 1e-7)
-    return np.stack([ph, x, xd, yd], -1)
+    return attractor_region_states(n, seed=seed)
 
 
 def test_jit_vmap_and_batch_agree(model):

@@ -36,12 +36,13 @@ def drill():
 
 
 def test_covering_contains_the_orbit_after_its_transient(drill):
-    # the seed's orbit: about 1900 bouncing impacts, then (t ~ 2.1 s) the ball lies still
-    # and the oscillator hops; 100 impacts are dropped as the transient into A_Q
+    # the seed's orbit: some hundreds to thousands of bouncing impacts (the length of the
+    # chaotic transient depends on rounding: 0.1-2 s), then the ball lies still and the
+    # oscillator hops; 100 impacts are dropped as the transient into A_Q
     orbit, boxes = drill["orbit"], drill["boxes"]
     states = orbit.states[100:]
     hopping = np.isin(orbit.status[99:], [int(vj.Status.LANDED)])
-    assert len(states) > 1500 and hopping.sum() > 5
+    assert len(states) > 300 and hopping.sum() > 5
     inside = boxes.contains(states)
     # Not all: the selection keeps a box only if an image of one of the (16) random test
     # points of the boxes around it lands there, and boxes that the natural measure

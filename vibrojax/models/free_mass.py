@@ -285,8 +285,16 @@ class _Carry(NamedTuple):
 
 
 def _opaque_one(x):
-    """The int 1, computed from data so that the compiler cannot see it (materialize)."""
-    return 1 + jnp.minimum(jnp.isnan(x.reshape(-1)[0]).astype(jnp.int32), 0)
+    """The int 1, computed from data so that the compiler cannot see it (materialize).
+
+    From a float: 1 + min(isnan(x0), 0); from a non-negative int (an iteration count):
+    1 + min(x0, 0). (isnan of an int folds to a constant, which would let XLA remove
+    the one-trip loops and fuse again.)
+    """
+    x0 = x.reshape(-1)[0]
+    if jnp.issubdtype(x0.dtype, jnp.integer):
+        return 1 + jnp.minimum(x0, 0).astype(jnp.int32)
+    return 1 + jnp.minimum(jnp.isnan(x0).astype(jnp.int32), 0)
 
 
 def _init(k: _Consts, z):

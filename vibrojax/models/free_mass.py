@@ -573,7 +573,7 @@ def _retry(k: _Consts, c: _Carry, extra: int, m: int) -> _Carry:
 
 
 @functools.partial(jax.jit, static_argnames=("budget", "retry"))
-def impact_map(model: FreeMassDrill, z, *, budget: int = 10,
+def impact_map(model: FreeMassDrill, z, *, budget: int = 8,
                retry: tuple = DEFAULT_RETRY):
     """One step of the impact map (Eq. 27): the state after the next ball–plunger contact.
 
@@ -632,7 +632,7 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 10,
     return zn, out
 
 
-def drill_map(model: FreeMassDrill, *, budget: int = 10, retry: tuple = DEFAULT_RETRY):
+def drill_map(model: FreeMassDrill, *, budget: int = 8, retry: tuple = DEFAULT_RETRY):
     """The impact map as a batched point map for the set-oriented engine.
 
     Returns f with f(Z) for Z of shape (B, 4) giving the images (B, 4); lanes the

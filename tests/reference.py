@@ -92,6 +92,34 @@ Decisions on points the spec leaves open (or where the reference needs a rule)
     zero flight time.  (The first version of the doc called such states
     INVALID, but the map produces them: a plunger coming down on a ball that
     bounces near the deflector shrinks the gap geometrically.)
+13. ``pinch_rule`` (docs/contact_rules.md): "sequential" (default) or
+    "simultaneous".  The rule applies to the two pinches that start from a
+    persistent contact: the plunger landing on the resting ball (from ``_rest``)
+    and the carried ball reaching the deflector (from ``_carry``).  Every other
+    three-body contact (the squeezed ball, the cases of decision 4) is the
+    zero-gap limit of binary impacts and keeps the sequential sequence under both
+    rules.  The simultaneous outcome is found here by enumerating the four active
+    sets of the 2x2 complementarity problem in mpmath (``_lcp_simultaneous``), not
+    from a closed form.  A rebound that starts a Zeno sequence of such pinches
+    shorter than T_C (tip on the resting ball: relative acceleration
+    A cos phi - eps - a < 0; carried pair: -eps - mu (a - A cos phi)/(1 + mu) < 0)
+    is closed as a plastic landing: impulse -(v0 + mu q0), energy the whole
+    kinetic energy 1/2 (v0^2 + mu q0^2), then the stack phase.  The energy of a
+    separating simultaneous pinch is the kinetic energy it dissipates; its
+    deflector impulse is P2.
+14. A ball lying on the deflector (U <= tol_u, |Vy| <= 8 eps (1 + |Vx| + |Vy|))
+    starts the step at rest whatever the plunger does (docs/contact_rules.md):
+    U := 0, Vy := 0 (its residue to the support).  Without this rule a tip leaving
+    the resting ball slowly (a simultaneous pinch's rebound) would see the ball at
+    the float64 rounding height of X - A cos phi (~1e-17) and bounce it there.
+15. Zeno closure of the sequential rule (docs/contact_rules.md): a sequential pinch
+    sequence (any start: resting ball, carried ball, squeeze, the cases of decision 4)
+    that separates with ball speed vf and tip speed qf starts a chatter bounded by
+    T_z = 4 (vf + mu qf) / (mu (1 - max(alpha1, alpha2)) |A cos phi - eps - a|) when
+    A cos phi - eps - a < 0.  If T_z <= T_C (or nothing leaves, vf + mu qf <= 0) the
+    pinch is closed as a plastic landing: impulse -(v0 + mu q0) in all, energy the
+    sub-impact losses plus the outgoing 1/2 (vf^2 + mu qf^2), then the stack phase
+    (LANDED / STUCK).  The test comes before the single-bounce rule of decision 4.
 """
 
 from __future__ import annotations
@@ -113,6 +141,7 @@ MAX_BOUNCES = 20000         # explicit deflector bounces per step (then BUDGET)
 PINCH_MAX_SUB = 200000      # explicit pinch sub-impacts
 PINCH_EXPLICIT_BIG = 4000   # explicit sub-impacts before the eigen tail (mu >= 1e4)
 PINCH_CONV = mpf("1e-35")   # relative size at which the pinch counts as converged
+PINCH_RULES = ("sequential", "simultaneous")
 MAX_BRACKET_IT = 400
 SQUEEZE_HEIGHT = mpf("1e-8")  # ball height (ell) below which a ball moving down is squeezed
 ZENO_SKIP = 0               # tests: do not close the Zeno tail at the first n bounces
@@ -455,11 +484,104 @@ def pinch_details(mu, alpha1, alpha2, start=(0, -1)):
                                    (float(start[0]), float(start[1]))))
 
 
+def _lcp_simultaneous(mu, a1, a2, v0, q0):
+    """Simultaneous pinch by enumeration of the active sets (mp).
+
+    Impulses P1 (plunger-ball), P2 (ball-deflector) >= 0 per unit ball mass,
+    v' = v0 + P2 - P1, q' = q0 + P1/mu.  Contact rates g1 = q - v, g2 = v; with the
+    approach rates c_i = min(g_i, 0), an active contact (P_i > 0) leaves with
+    g_i' = -alpha_i c_i, an inactive one needs g_i' >= -alpha_i c_i.  Every active
+    set is tried (a linear system in the active impulses); the consistent ones are
+    returned as a list of (v', q', P1, P2).
+    """
+    al = (a1, a2)
+    c = (min(q0 - v0, mpf(0)), min(v0, mpf(0)))
+    tol = mpf(10) ** (-(DPS - 8)) * (1 + abs(v0) + abs(q0)) * (1 + mu)
+
+    def post(P1, P2):
+        v = v0 + P2 - P1
+        q = q0 + P1 / mu
+        return v, q, (q - v, v)
+
+    # d g_i' / d P_j (the Delassus matrix), built from post() itself
+    g0 = post(mpf(0), mpf(0))[2]
+    cols = [post(mpf(1), mpf(0))[2], post(mpf(0), mpf(1))[2]]
+    W = [[cols[j][i] - g0[i] for j in range(2)] for i in range(2)]
+    found = []
+    for active in ((0, 1), (0,), (1,), ()):
+        P = [mpf(0), mpf(0)]
+        if active:
+            M = mp.matrix([[W[i][j] for j in active] for i in active])
+            rhs = mp.matrix([-al[i] * c[i] - g0[i] for i in active])
+            sol = mp.lu_solve(M, rhs)
+            for k, i in enumerate(active):
+                P[i] = sol[k]
+        v, q, g = post(P[0], P[1])
+        ok = all(P[i] >= -tol for i in active)
+        ok = ok and all(g[i] >= -al[i] * c[i] - tol for i in range(2) if i not in active)
+        if ok:
+            found.append((v, q, P[0], P[1]))
+    return found
+
+
+def simultaneous_pinch(mu, alpha1, alpha2, start=(0, -1)):
+    """The simultaneous rule from (v0, q0) = start: (v', q', P1, P2, energy lost) as
+    floats.  Raises if the complementarity problem does not have exactly one
+    solution (up to degenerate active sets with a zero impulse)."""
+    with mp.workdps(DPS):
+        sols = _lcp_simultaneous(mpf(mu), mpf(alpha1), mpf(alpha2), mpf(start[0]),
+                                 mpf(start[1]))
+        if not sols:
+            raise ValueError(f"no consistent active set for {start}")
+        v, q, P1, P2 = sols[0]
+        for other in sols[1:]:
+            if any(abs(x - y) > mpf(10) ** (-(DPS - 10)) * (1 + abs(y))
+                   for x, y in zip(other, sols[0])):
+                raise ValueError(f"several solutions for {start}: {sols}")
+        v0, q0, mu_ = mpf(start[0]), mpf(start[1]), mpf(mu)
+        E = ((v0 * v0 + mu_ * q0 * q0) - (v * v + mu_ * q * q)) / 2
+        return tuple(float(x) for x in (v, q, P1, P2, E))
+
+
+def _simultaneous_record(m, ph, v0, q0):
+    """The simultaneous pinch at phase ph from (v0, q0) (mp), with the Zeno closure of
+    decision 13.  Same keys as the sequential record."""
+    mu, a1, a2 = m.mu, m.a1, m.a2
+    sols = _lcp_simultaneous(mu, a1, a2, v0, q0)
+    if not sols:
+        raise _BudgetSignal()
+    vf, qf, _P1, P2 = sols[0]
+    scale = abs(v0) + abs(q0)
+    tiny = mpf(10) ** (-(DPS - 8)) * scale
+    c = mp.cos(ph)
+    close = False
+    if abs(vf) <= tiny:
+        # the ball stays at rest; the tip leaves it at qf and is pressed back by ks < 0
+        vf = mpf(0)
+        ks = m.A * c - m.g - m.a
+        close = ks <= 0 and qf <= (1 - a1) * (-ks) * T_C / 2
+    elif abs(qf - vf) <= tiny:
+        # ball and plunger leave the deflector together; the carried pair falls back
+        qf = vf
+        acc = -m.g - mu * (m.a - m.A * c) / (1 + mu)
+        close = acc < 0 and vf <= (1 - a2) * (-acc) * T_C / 2
+    ke0 = (v0 * v0 + mu * q0 * q0) / 2
+    if close:
+        return {"sep": False, "v": mpf(0), "q": mpf(0), "J": -(v0 + mu * q0), "E": ke0,
+                "n": 0, "only_deflector": False}
+    return {"sep": True, "v": vf, "q": qf, "J": P2, "E": ke0 - (vf * vf + mu * qf * qf) / 2,
+            "n": 1, "only_deflector": False}
+
+
 # --------------------------------------------------------------------------------------
 # One map step
 # --------------------------------------------------------------------------------------
 class _Model:
-    def __init__(self, u0, frequency, mass_ratio, alpha1, alpha2, preload, gravity, eps):
+    def __init__(self, u0, frequency, mass_ratio, alpha1, alpha2, preload, gravity, eps,
+                 pinch_rule="sequential"):
+        if pinch_rule not in PINCH_RULES:
+            raise ValueError(f"pinch_rule must be one of {PINCH_RULES}, got {pinch_rule!r}")
+        self.rule = pinch_rule
         for name, val in (("u0", u0), ("frequency", frequency), ("mass_ratio", mass_ratio),
                           ("alpha1", alpha1), ("alpha2", alpha2), ("preload", preload),
                           ("gravity", gravity), ("eps", eps)):
@@ -518,7 +640,7 @@ def _free_osc(m, X0, Vx, phi):
 
 
 def reference_step(z, u0=10e-6, frequency=20e3, mass_ratio=200.0, alpha1=0.9, alpha2=0.7,
-                   preload=10.0, gravity=9.81, eps=_F64_EPS):
+                   preload=10.0, gravity=9.81, eps=_F64_EPS, pinch_rule="sequential"):
     """One step of the impact map from z = (phi, x, xdot, ydot) (SI) just after a
     ball-plunger contact.  See the module docstring and docs/contact_rules.md.
 
@@ -542,7 +664,7 @@ def reference_step(z, u0=10e-6, frequency=20e3, mass_ratio=200.0, alpha1=0.9, al
                         'cross' or 'touch'
       pinch_sub         (pinches only) explicit sub-impacts of the pinch record
     """
-    m = _Model(u0, frequency, mass_ratio, alpha1, alpha2, preload, gravity, eps)
+    m = _Model(u0, frequency, mass_ratio, alpha1, alpha2, preload, gravity, eps, pinch_rule)
     with mp.workdps(DPS):
         try:
             return _step(m, z)
@@ -617,6 +739,13 @@ def _step(m, z):
     if U < 0 or U <= TAU or (U <= SQUEEZE_HEIGHT and Vy < -vtiny):
         X = A * cphi
         U = mpf(0)
+    elif U <= tol_u and abs(Vy) <= vtiny:
+        # a ball lying on the deflector (docs/contact_rules.md, input validity) starts
+        # at rest; a rounding residue of Vy goes to the support (decision 14)
+        X = A * cphi
+        U = mpf(0)
+        st.J += -Vy
+        Vy = mpf(0)
     r = p - Vy
     if r < 0:
         # plastic ball-plunger contact conserving Vy + mu Vx
@@ -785,7 +914,7 @@ def _rest(m, st, phi, X0, Vx0, sr):
     Xs = X0 + sp * (Vx0 - (m.g + m.a) * sp / 2)
     Vxs = Vx0 - (m.g + m.a) * sp
     q0 = Vxs + A * mp.sin(phi + sp)
-    return _pinch_at(m, st, phi, sp, mpf(0), q0, Xs, Vxs)
+    return _pinch_at(m, st, phi, sp, mpf(0), q0, Xs, Vxs, persistent=True)
 
 
 # ---- carry -----------------------------------------------------------------------------
@@ -822,7 +951,7 @@ def _carry(m, st, phi, X0, Vx0, Vy0):
         q0 = yc.f1(t)
         Xs = Xc(t)
         Vxs = Vxc(t)
-        return _pinch_at(m, st, phi, t, q0, q0, Xs, Vxs)
+        return _pinch_at(m, st, phi, t, q0, q0, Xs, Vxs, persistent=True)
     if srel is None:
         raise _BudgetSignal()
     ycd = ("qc", yc.b0, yc.b1, yc.b2, yc.k, yc.psi)
@@ -834,9 +963,11 @@ def _carry(m, st, phi, X0, Vx0, Vy0):
 
 
 # ---- pinch and stack -------------------------------------------------------------------
-def _pinch_at(m, st, phi, sp, v0, q0, Xs, Vxs, flight_start=False):
+def _pinch_at(m, st, phi, sp, v0, q0, Xs, Vxs, flight_start=False, persistent=False):
     """Simultaneous contact of deflector, ball and plunger at sigma = sp with ball
-    velocity v0 and plunger velocity q0 (U = 0)."""
+    velocity v0 and plunger velocity q0 (U = 0).  ``persistent``: the pinch starts
+    from a persistent contact (ball resting, or carried), where the pinch rule applies
+    (decision 13)."""
     A, mu = m.A, m.mu
     ph = phi + sp
     if q0 - v0 < 0:
@@ -844,7 +975,11 @@ def _pinch_at(m, st, phi, sp, v0, q0, Xs, Vxs, flight_start=False):
     else:
         st.speed = v0 if v0 < 0 else mpf(0)
     # unit directions of the doc are cached per model
-    if v0 == 0 and q0 < 0:
+    sequential = not (m.rule == "simultaneous" and persistent and q0 < 0)
+    if not sequential:
+        rec = _simultaneous_record(m, ph, v0, q0)
+        scale = mpf(1)
+    elif v0 == 0 and q0 < 0:
         rec = pinch_details(m.raw[2], m.raw[3], m.raw[4], (0.0, -1.0))
         scale = -q0
     elif v0 == q0 and q0 < 0:
@@ -859,6 +994,18 @@ def _pinch_at(m, st, phi, sp, v0, q0, Xs, Vxs, flight_start=False):
     else:
         rec = _pinch(mu, m.a1, m.a2, v0, q0)
         scale = mpf(1)
+    if sequential and rec["sep"] and _chatter_closes(m, ph, rec["v"] * scale,
+                                                     rec["q"] * scale):
+        # decision 15: the chatter the separation starts ends within T_C -> a plastic
+        # landing at once; the bodies end at rest, so the deflector takes the rest of
+        # the momentum (total -(v0 + mu q0)) and the outgoing kinetic energy
+        vf, qf = rec["v"] * scale, rec["q"] * scale
+        st.events.append("K")
+        st.events.append("L")
+        st.extra["pinch_sub"] = rec["n"]
+        st.J += rec["J"] * scale - (vf + mu * qf)
+        st.E += rec["E"] * scale * scale + (vf * vf + mu * qf * qf) / 2
+        return _stack(m, st, phi, sp)
     if rec["sep"] and rec.get("only_deflector", False) and flight_start:
         # a single bounce: an ordinary deflector impact at sigma = 0, the step goes on
         st.hits += 1
@@ -875,6 +1022,20 @@ def _pinch_at(m, st, phi, sp, v0, q0, Xs, Vxs, flight_start=False):
         vf, qf = rec["v"] * scale, rec["q"] * scale
         return _result(m, st, "PINCH", ph, A * mp.cos(ph), qf - A * mp.sin(ph), vf, sp)
     return _stack(m, st, phi, sp)
+
+
+def _chatter_closes(m, ph, vf, qf):
+    """Decision 15: does the chatter after a separating sequential pinch at phase ph
+    (ball leaving at vf >= 0, tip at qf >= vf) end within T_C?  Bound (derived in
+    docs/contact_rules.md, margin 2 included): T_z = 4 (vf + mu qf) / (mu (1 - max(a1,
+    a2)) |ks|) with the tip's deceleration ks = A cos ph - eps - a < 0; nothing
+    outgoing always closes."""
+    P = vf + m.mu * qf
+    if P <= 0:
+        return True
+    ks = m.A * mp.cos(ph) - m.g - m.a
+    rate = m.mu * (1 - max(m.a1, m.a2)) * (-ks)
+    return rate > 0 and 4 * P <= rate * T_C
 
 
 def _flight_after_start_bounce(m, st, phi, X0, Vx0, w):

@@ -56,6 +56,10 @@ def _add_model_flags(p: argparse.ArgumentParser, note: str) -> None:
     for flag, (field, text) in MODEL_FLAGS.items():
         g.add_argument(f"--{flag}", type=float, default=None,
                        help=f"{text} [default {getattr(d, field):g}]")
+    from vibrojax.models.free_mass import PINCH_RULES
+
+    g.add_argument("--pinch-rule", dest="pinch_rule", choices=PINCH_RULES, default=None,
+                   help=f"how a pinch is resolved (docs/contact_rules.md) [default {d.pinch_rule}]")
 
 
 def _model_from(args: argparse.Namespace, meta: dict[str, Any] | None = None):
@@ -64,6 +68,8 @@ def _model_from(args: argparse.Namespace, meta: dict[str, Any] | None = None):
 
     given = {field: getattr(args, field) for _, (field, _) in MODEL_FLAGS.items()
              if getattr(args, field) is not None}
+    if getattr(args, "pinch_rule", None) is not None:
+        given["pinch_rule"] = args.pinch_rule
     if meta is not None:
         saved = meta.get("model")
         if not isinstance(saved, dict):
@@ -73,11 +79,12 @@ def _model_from(args: argparse.Namespace, meta: dict[str, Any] | None = None):
             saved = {}
         clash = {k: (v, saved[k]) for k, v in given.items() if k in saved and saved[k] != v}
         if clash:
-            text = ", ".join(f"{k}={v[0]:g} (file: {v[1]:g})" for k, v in clash.items())
+            text = ", ".join(f"{k}={v[0]} (file: {v[1]})" for k, v in clash.items())
             raise CLIError(f"model flags differ from the parameters the input was made with: {text}")
         given = {**saved, **given}
     try:
-        return FreeMassDrill(**{k: float(v) for k, v in given.items()})
+        return FreeMassDrill(**{k: v if k == "pinch_rule" else float(v)
+                                for k, v in given.items()})
     except (TypeError, ValueError) as e:
         raise CLIError(str(e)) from None
 

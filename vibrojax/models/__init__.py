@@ -1,5 +1,17 @@
 """Model hierarchy: one module per model (parameters, event geometry, impact laws)."""
 
-from .free_mass import FreeMassDrill, ImpactInfo, Status, drill_map, impact_map, pinch_outcome
+from .free_mass import (
+    CHATTER_MARGIN,
+    PINCH_RULES,
+    FreeMassDrill,
+    ImpactInfo,
+    Status,
+    drill_map,
+    impact_map,
+    pinch_chatter_bound,
+    pinch_outcome,
+    simultaneous_pinch,
+)
 
-__all__ = ["FreeMassDrill", "ImpactInfo", "Status", "drill_map", "impact_map", "pinch_outcome"]
+__all__ = ["CHATTER_MARGIN", "PINCH_RULES", "FreeMassDrill", "ImpactInfo", "Status", "drill_map",
+           "impact_map", "pinch_chatter_bound", "pinch_outcome", "simultaneous_pinch"]

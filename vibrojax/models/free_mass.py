@@ -28,21 +28,27 @@ from jax import lax
 from ..events import contact_step, materialize, safe_step, shift_trig, taylor_shift
 
 __all__ = [
+    "CHATTER_MARGIN",
+    "PINCH_RULES",
     "STICK_TIME",
     "FreeMassDrill",
     "ImpactInfo",
     "Status",
     "drill_map",
     "impact_map",
+    "pinch_chatter_bound",
     "pinch_outcome",
+    "simultaneous_pinch",
 ]
 
 TWO_PI = 2.0 * math.pi
 STICK_TIME = 1e-6  # T_c: chatter lasting at most this (in 1/Ω) is closed as sticking
+CHATTER_MARGIN = 2.0  # safety factor of the sequential pinch's chatter bound (pinch_chatter_bound)
 GRAZE_FACTOR = 8.0  # a contact with |relative velocity| ≤ 8·sqrt(eps) (in ℓΩ) is grazing
 PINCH_ITERS = 4096  # explicit sub-impacts of the pinch sequence (once per model)
 SQUEEZE_ITERS = 256  # explicit sub-impacts of a per-lane pinch (squeezed ball)
 SQUEEZE_HEIGHT = 1e-8  # ball height (in ℓ) below which a ball moving down is squeezed
+PINCH_RULES = ("sequential", "simultaneous")  # values of FreeMassDrill.pinch_rule
 
 FLIGHT, REST, CARRY = 0, 1, 2
 _NONE, _PLUNGER, _PINCH, _CARRY_PINCH, _RELEASE, _SQUEEZE = 0, 1, 2, 3, 4, 5
@@ -78,6 +84,11 @@ class FreeMassDrill(eqx.Module):
         alpha2: restitution coefficient ball–deflector (Eq. 16), in [0, 1].
         preload: F_A/M (m/s²), > −gravity (physics.md (1): the text's "F_A · M").
         gravity: g (m/s²), > 0.
+        pinch_rule: how a pinch (plunger landing on the resting ball, carried ball
+            reaching the deflector) is resolved, one of `PINCH_RULES`: "sequential"
+            (default; the two impact laws in turn, `pinch_outcome`) or "simultaneous"
+            (both contacts at once, `simultaneous_pinch`). Static: part of the
+            pytree structure, so jit compiles once per rule. docs/contact_rules.md.
     """
 
     u0: float = 10e-6
@@ -87,8 +98,12 @@ class FreeMassDrill(eqx.Module):
     alpha2: float = 0.7
     preload: float = 10.0
     gravity: float = 9.81
+    pinch_rule: str = eqx.field(static=True, default="sequential")
 
     def __check_init__(self):
+        if not (isinstance(self.pinch_rule, str) and self.pinch_rule in PINCH_RULES):
+            raise ValueError(f"FreeMassDrill.pinch_rule = {self.pinch_rule!r} is invalid: "
+                             f"allowed one of {PINCH_RULES}")
         # Only validate concrete Python numbers (traced values pass through for grad/vmap).
         vals = {k: getattr(self, k) for k in
                 ("u0", "frequency", "mass_ratio", "alpha1", "alpha2", "preload", "gravity")}
@@ -125,8 +140,17 @@ class FreeMassDrill(eqx.Module):
         return self.u0 / ell, self.gravity / acc, self.preload / acc
 
     def to_dict(self) -> dict:
-        return {k: float(getattr(self, k)) for k in
-                ("u0", "frequency", "mass_ratio", "alpha1", "alpha2", "preload", "gravity")}
+        """The parameters as plain Python values; ``FreeMassDrill(**d)`` rebuilds the model.
+
+        ``pinch_rule`` appears only when it is not the default "sequential", so that
+        default models keep the dict (and the result tags, saved files) they had before
+        the rule was selectable.
+        """
+        d = {k: float(getattr(self, k)) for k in
+             ("u0", "frequency", "mass_ratio", "alpha1", "alpha2", "preload", "gravity")}
+        if self.pinch_rule != "sequential":
+            d["pinch_rule"] = self.pinch_rule
+        return d
 
 
 class ImpactInfo(NamedTuple):
@@ -221,6 +245,85 @@ def pinch_outcome(mu, alpha1, alpha2, v0, q0, iters: int = PINCH_ITERS):
     tr, det = m11 + m22, m11 * m22 - m12 * m21
     geometric = tr * tr - 4.0 * det >= 0  # real eigenvalues: no late separation
     return v, q, imp, eng, n, done, done | geometric
+
+
+# ---------------------------------------------------------------------------------------------
+# The pinch: simultaneous rule (generalized Newton law), closed form.
+# ---------------------------------------------------------------------------------------------
+def simultaneous_pinch(mu, alpha1, alpha2, v0, q0):
+    """Both contacts of a pinch resolved at once (``pinch_rule="simultaneous"``; dimensionless).
+
+    Unknowns: the impulses P1 (plunger–ball) and P2 (ball–deflector) per unit ball mass,
+    P1, P2 ≥ 0; v' = v0 + P2 − P1 (ball, mass 1), q' = q0 + P1/μ (plunger, mass μ).
+    Contact rates γ1 = q − v, γ2 = v; each closed contact obeys Newton's law with
+    complementarity on its approach rate γ̂_i = min(γ_i, 0):
+
+        ξ_i = γ_i' + α_i γ̂_i ≥ 0,   P_i ≥ 0,   ξ_i P_i = 0,
+
+    an LCP ξ = W P + γ + α γ̂ with the Delassus matrix W = [[(1+μ)/μ, −1], [−1, 1]]
+    (positive definite: one solution). For a pinch both contacts close or rest
+    (v0 ≤ 0, q0 − v0 ≤ 0); then W⁻¹ = μ[[1, 1], [1, (1+μ)/μ]] has positive entries,
+    so both contacts are active and
+
+        P1 = −μ[(1+α1)γ1 + (1+α2)γ2],   P2 = −μ(1+α1)γ1 − (1+μ)(1+α2)γ2,
+        v' = −α2 v0,   q' − v' = −α1 (q0 − v0).
+
+    Ball at rest (0, q0 < 0): v' = 0, q' = −α1 q0, P2 = −μ(1+α1) q0. Carried ball
+    (q0 = v0 < 0): v' = q' = −α2 v0, P2 = −(1+μ)(1+α2) v0. The deflector energy of the
+    rule is the kinetic energy lost, ½Σ(1−α_i) P_i |γ_i| (docs/contact_rules.md).
+
+    Only valid for v0 ≤ 0, q0 − v0 ≤ 0 (not checked: pure array code).
+    Returns (v', q', P1, P2, energy).
+    """
+    dt = jnp.result_type(v0, q0, float)
+    mu, a1, a2, v0, q0 = (jnp.asarray(x, dt) for x in (mu, alpha1, alpha2, v0, q0))
+    g = q0 - v0
+    b1, b2 = (1.0 + a1) * g, (1.0 + a2) * v0
+    p1 = -mu * (b1 + b2)
+    p2 = -mu * b1 - (1.0 + mu) * b2
+    v = -a2 * v0
+    q = v - a1 * g
+    energy = 0.5 * ((1.0 - a1) * p1 * (-g) + (1.0 - a2) * p2 * (-v0))
+    return v, q, p1, p2, energy
+
+
+# ---------------------------------------------------------------------------------------------
+# Zeno closure after a separating sequential pinch.
+# ---------------------------------------------------------------------------------------------
+def pinch_chatter_bound(mu, alpha1, alpha2, kappa_s, v, q):
+    """Bound on the duration of the chatter that a separating sequential pinch starts
+    (dimensionless: time in 1/Ω; docs/contact_rules.md, "Zeno closure of the sequential
+    rule").
+
+    After the pinch the ball leaves the deflector at v ≥ 0 and the tip at q ≥ v, with
+    outgoing momentum P = v + μq (per unit ball mass). Where the stack condition holds,
+    κ_s = A cos φ − ε − a < 0 (the tip decelerates towards the deflector; physics.md,
+    "Oscillator resting on the stack"), the phase is frozen on the chatter's time scale
+    and the motion is homogeneous: velocities scale with P, times with P/(μ|κ_s|). The
+    oscillator's weight in that frame, μ|κ_s| (the stack force N_s/m), brings the centre
+    of mass back to the deflector within 2P/(μ|κ_s|); every later cycle (the pair
+    carried back onto the deflector, the ball bouncing under the tip, the tip hopping
+    on the ball) returns at most the fraction α̂ = max(α1, α2) of the momentum. The
+    geometric series and the safety factor m = `CHATTER_MARGIN` give
+
+        T_z = 2m (v + μ q) / (μ (1 − α̂) |κ_s|).
+
+    The cycle estimate (m = 1) is not a theorem; checked against chatter resolved step
+    by step (tests/test_pinch_rule.py), the durations reach 0.35 of it at α = (0.9, 0.7)
+    (μ from 0.2 to 50) and 0.92 at α1 = α2 = 0.1–0.3 (μ = 0.3–3), hence m = 2.
+
+    T_z = 0 when P ≤ 0 (nothing leaves: a plastic landing); +inf when κ_s ≥ 0 (the tip
+    is not pressed back) or α̂ = 1 (no guaranteed decrease). With v = 0 and m = 1 the
+    closure T_z ≤ T_c would read q ≤ ½(1 − α̂)|κ_s| T_c, the simultaneous rule's tip
+    criterion.
+    """
+    dt = jnp.result_type(v, q, kappa_s, float)
+    mu, a1, a2, ks, v, q = (jnp.asarray(x, dt) for x in (mu, alpha1, alpha2, kappa_s, v, q))
+    p = v + mu * q
+    rate = mu * (1.0 - jnp.maximum(a1, a2)) * (-ks)
+    finite = rate > 0
+    return jnp.where(p <= 0, 0.0, jnp.where(
+        finite, 2.0 * CHATTER_MARGIN * p / jnp.where(finite, rate, 1.0), jnp.inf))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -507,25 +610,90 @@ def _finish(k: _Consts, z, c: _Carry, valid, carry, pinch):
     return zn, info
 
 
-def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int):
+def _simultaneous_lanes(k: _Consts, ph, from_carry, lam):
+    """Per-lane outcomes of the simultaneous rule for the two fixed pinch directions.
+
+    Plunger on the resting ball, (v, q) = λ(0, −1): the ball stays, the tip rebounds at
+    α1λ; a carried ball, λ(−1, −1): both rebound together at α2λ (`simultaneous_pinch`).
+    The rebound starts a Zeno sequence of such pinches when the relative acceleration
+    presses the bodies back: on the resting ball κ_s = A cos φ − ε − a (the tip relative
+    to the supported ball), for the carried pair ÿ_c = −ε − μ(a − A cos φ)/(1 + μ). As
+    for sticking at the plunger, a sequence lasting 2w/((1 − α)|κ|) ≤ T_c is closed at
+    once as a plastic landing (momentum and all kinetic energy to the deflector); the
+    stack contact follows (LANDED/STUCK). A pinch that is not closed separates (PINCH,
+    one deflector impact).
+    """
+    dt = lam.dtype
+    one = jnp.ones((), dt)
+    rest = simultaneous_pinch(k.mu, k.a1, k.a2, 0.0 * one, -one)
+    carr = simultaneous_pinch(k.mu, k.a1, k.a2, -one, -one)
+    v_u, q_u, _p1, imp_u, eng_u = (jnp.where(from_carry, b, a) for a, b in zip(rest, carr))
+    v_f, q_f = v_u * lam, q_u * lam
+    cph = jnp.cos(ph)
+    kap_s = k.A * cph - k.eps_g - k.a
+    close_rest = (kap_s <= 0) & (q_f <= 0.5 * (1.0 - k.a1) * (-kap_s) * STICK_TIME)
+    acc = -k.eps_g - k.mu * (k.a - k.A * cph) / (1.0 + k.mu)
+    close_pair = (acc < 0) & (v_f <= 0.5 * (1.0 - k.a2) * (-acc) * STICK_TIME)
+    close = jnp.where(v_f > 0, close_pair, close_rest)
+    # plastic landing: momentum −(v + μq) and kinetic energy ½(v² + μq²) of the arrival
+    m_u = jnp.where(from_carry, 1.0 + k.mu, k.mu)
+    imp = jnp.where(close, m_u * lam, imp_u * lam)
+    eng = jnp.where(close, 0.5 * m_u * lam * lam, eng_u * lam * lam)
+    zero = jnp.zeros_like(lam)
+    sep = ~close
+    hits = sep.astype(jnp.int32)
+    return (jnp.where(sep, v_f, zero), jnp.where(sep, q_f, zero), imp, eng, hits, sep,
+            jnp.ones(lam.shape, bool))
+
+
+def _sequential_closes(k: _Consts, cph, v_f, q_f):
+    """Lanes whose separating sequential pinch at phase φ (cph = cos φ) starts a chatter
+    that ends within T_c (`pinch_chatter_bound` ≤ STICK_TIME)."""
+    kap_s = k.A * cph - k.eps_g - k.a
+    return pinch_chatter_bound(k.mu, k.a1, k.a2, kap_s, v_f, q_f) <= STICK_TIME
+
+
+def _close_plastic(k: _Consts, close, imp, eng, v_f, q_f):
+    """Close the chatter after a separating pinch as a plastic landing at once: the
+    bodies end at rest, so the outgoing momentum v + μq is taken out through the
+    deflector (its impulse becomes P_out − P_in − P_out = −P_in, all the arrival
+    momentum, and the momentum identity stays exact), and the outgoing kinetic energy
+    ½(v² + μq²), dissipated in the chatter, is counted as deflector energy."""
+    p_out = v_f + k.mu * q_f
+    e_out = 0.5 * (v_f * v_f + k.mu * q_f * q_f)
+    zero = jnp.zeros_like(v_f)
+    return (jnp.where(close, imp - p_out, imp), jnp.where(close, eng + e_out, eng),
+            jnp.where(close, zero, v_f), jnp.where(close, zero, q_f))
+
+
+def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "sequential"):
     """Per-lane pinch outcomes (v_f, q_f, impulse, energy, hits, separated, |q0|).
 
     A plunger landing on the resting ball and a carried ball reaching the deflector
     start from fixed directions, (0, −1) and (−1, −1): by homogeneity one sequence
-    per model serves all lanes. A squeezed ball starts from its own (v, q), so those
-    lanes (at most m per batch) are gathered and resolved individually; a squeezed
-    lane that does not fit, or whose sequence neither separates nor reaches its
-    geometric regime, is left unfinished (status BUDGET).
+    per model serves all lanes ("sequential"), or the closed form of
+    `_simultaneous_lanes` ("simultaneous"; ``rule`` is static). A squeezed ball starts
+    from its own (v, q) and is resolved by the sequential sequence under both rules
+    (it is the zero-gap limit of the binary impacts that led to it; see
+    docs/contact_rules.md), so those lanes (at most m per batch) are gathered and
+    resolved individually; a squeezed lane that does not fit, or whose sequence
+    neither separates nor reaches its geometric regime, is left unfinished (BUDGET).
+    Every separation of the sequential sequence whose chatter is bounded by T_c
+    (`pinch_chatter_bound`) is closed as a plastic landing (`_close_plastic`).
     """
     dt = c.g0.dtype
     one = jnp.ones((), dt)
-    rest = pinch_outcome(k.mu, k.a1, k.a2, 0.0 * one, -one)
-    carr = pinch_outcome(k.mu, k.a1, k.a2, -one, -one)
     from_carry = c.outcome == _CARRY_PINCH
     lam = -jnp.minimum(c.g1, 0.0)
-    tab = [jnp.where(from_carry, b, a) for a, b in zip(rest, carr)]
-    v_f, q_f, imp, eng, hits, sep, ok = (tab[0] * lam, tab[1] * lam, tab[2] * lam,
-                                         tab[3] * lam * lam, tab[4], tab[5], tab[6])
+    if rule == "sequential":
+        rest = pinch_outcome(k.mu, k.a1, k.a2, 0.0 * one, -one)
+        carr = pinch_outcome(k.mu, k.a1, k.a2, -one, -one)
+        tab = [jnp.where(from_carry, b, a) for a, b in zip(rest, carr)]
+        cols = (tab[0] * lam, tab[1] * lam, tab[2] * lam, tab[3] * lam * lam, tab[4], tab[5],
+                tab[6])
+    else:
+        cols = _simultaneous_lanes(k, c.ph, from_carry, lam)
+
     def gather(cols):
         idx = jnp.nonzero(squeeze, size=m, fill_value=0)[0]
         real = squeeze[idx]
@@ -536,8 +704,13 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int):
         out[-1] = out[-1] & (~squeeze | got)
         return tuple(out)
 
-    cols = (v_f, q_f, imp, eng, hits, sep, ok)
     v_f, q_f, imp, eng, hits, sep, ok = lax.cond(jnp.any(squeeze), gather, lambda c: c, cols)
+    # Zeno closure of the sequential sequence (both rules for a squeezed ball): a
+    # separation whose chatter ends within T_c is a plastic landing.
+    seq = squeeze if rule != "sequential" else jnp.ones_like(squeeze)
+    close = seq & sep & _sequential_closes(k, c.cph, v_f, q_f)
+    imp, eng, v_f, q_f = _close_plastic(k, close, imp, eng, v_f, q_f)
+    sep = sep & ~close
     # A plastic landing has infinitely many sub-impacts: like Zeno tails, not counted.
     hits = jnp.where(sep, hits, 0)
     return (v_f, q_f, imp, eng, hits, sep, jnp.where(squeeze, 0.0, lam)), ok
@@ -617,7 +790,7 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 8,
     for extra, frac in retry:
         c = _retry(k, c, extra, max(1, math.ceil(frac * zf.shape[0])))
     m = max(1, math.ceil(retry[0][1] * zf.shape[0])) if retry else 1
-    pinch, ok = _pinches(k, c, squeeze, zd[:, 3], p0, m)
+    pinch, ok = _pinches(k, c, squeeze, zd[:, 3], p0, m, model.pinch_rule)
     c = c._replace(done=c.done & ok)
     zn, info = _finish(k, zd, c, valid, carry, pinch)
     tscale = 1.0 / model.omega

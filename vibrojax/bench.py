@@ -139,16 +139,78 @@ HEADER = ("| dtype   | budget | Mmaps/s  | iters  | in bud. | t rel max | t rel 
           "-----------|-----------|-----------|-----------|----------|----------|")
 
 
+SWEEP_HEADER = ("| how | designs | starts | impacts | first call s | warm s | "
+                "maps/s = designs·starts·impacts/s (warm) |\n|---|---|---|---|---|---|---|")
+
+
+def bench_sweep(values: int = 1000, ics: int = 8, impacts: int = 1000, loop: int = 10):
+    """Throughput of a parameter sweep: ``values`` mass ratios × ``ics`` starts ×
+    ``impacts`` map steps with `vibrojax.time_averages` as one batched call, against
+    the same work done one design at a time (``loop`` designs timed, per design)."""
+    from .measures import time_averages
+    from .sweep import designs, initial_states
+
+    m, _ = designs(mass_ratio=np.geomspace(5.0, 1000.0, values))
+    z0 = jnp.asarray(initial_states(FreeMassDrill(), ics)[:, None, :])
+    rows = []
+    t0 = time.perf_counter()
+    jax.block_until_ready(time_averages(m, z0, impacts).energy)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(time_averages(m, z0, impacts).energy)
+    warm = time.perf_counter() - t0
+    rows.append({"how": "batched (vmap over designs)", "designs": values, "starts": ics,
+                 "impacts": impacts, "first_s": first, "warm_s": warm,
+                 "rate": values * ics * impacts / warm})
+    zs = z0[:, 0]
+    mus = np.geomspace(5.0, 1000.0, loop)
+    t0 = time.perf_counter()
+    jax.block_until_ready(time_averages(FreeMassDrill(mass_ratio=float(mus[0])), zs,
+                                        impacts).energy)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for mu in mus:
+        jax.block_until_ready(time_averages(FreeMassDrill(mass_ratio=float(mu)), zs,
+                                            impacts).energy)
+    warm = time.perf_counter() - t0
+    rows.append({"how": "one design at a time", "designs": loop, "starts": ics,
+                 "impacts": impacts, "first_s": first, "warm_s": warm,
+                 "rate": loop * ics * impacts / warm})
+    return rows
+
+
+def _fmt_sweep(r):
+    return (f"| {r['how']} | {r['designs']} | {r['starts']} | {r['impacts']} | "
+            f"{r['first_s']:.1f} | {r['warm_s']:.2f} | {r['rate'] / 1e6:.3f} M |")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description="vibrojax benchmarks")
     ap.add_argument("--n", type=int, default=2**20, help="states per batch")
     ap.add_argument("--budgets", default="6,8,10,16")
     ap.add_argument("--out", default="results/bench")
     ap.add_argument("--skip-pipeline", action="store_true")
+    ap.add_argument("--sweep-only", action="store_true",
+                    help="only the parameter-sweep throughput (1000 designs)")
+    ap.add_argument("--skip-sweep", action="store_true")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, " \
               f"jax {jax.__version__} on {jax.devices()[0].platform}"
+    if not args.skip_sweep:
+        print(f"parameter sweep (mass ratio 5..1000), machine: {machine}")
+        print(SWEEP_HEADER)
+        srows = bench_sweep()
+        for r in srows:
+            print(_fmt_sweep(r))
+        with open(f"{args.out}/sweep.json", "w") as fh:
+            json.dump({"machine": machine, "sweep": srows}, fh, indent=1)
+        with open(f"{args.out}/sweep.md", "w") as fh:
+            fh.write(f"machine: {machine}\n\n{SWEEP_HEADER}\n"
+                     + "\n".join(_fmt_sweep(r) for r in srows) + "\n")
+        print(f"written: {args.out}/sweep.md, {args.out}/sweep.json\n")
+        if args.sweep_only:
+            return
     print(f"impact map: {args.n} states, machine: {machine}")
     print("errors against float64 with budget 48 and retry tiers to 16384; t rel: |Δt|/flight time")
     print(HEADER)

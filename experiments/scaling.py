@@ -13,7 +13,10 @@ where v_eff = E[energy per step]/E[impulse per step] is an effective blow speed 
 single deflector impacts at speed v it is (1 − α2) v/2). ε and a are ~1e-4 for the
 seed's example, so if Ψ has a finite limit as ε, a → 0 the power grows
 *linearly* in u0 and f (not as u0² f³, as dimensional analysis alone would allow).
-The script measures P against u0 and against f (``--orbits`` random starts per design,
+The script measures P against u0 and against f at μ = 20 (``--mass-ratio``; there the
+ball keeps bouncing, whereas at the seed's μ = 200 orbits end hopping, where the power
+depends on which hop cycle rounding selects), and against μ ∈ [2, 50]
+(``--orbits`` random starts per design,
 ``--discard`` impacts dropped, ``--impacts`` averaged), fits log-log slopes, and plots
 Ψ = P / (force · u0Ω) against u0Ω²/g to show whether it collapses.
 
@@ -42,8 +45,9 @@ import vibrojax as vj
 from vibrojax import sweep
 
 
-def _series(param: str, values, orbits: int, discard: int, impacts: int, seed: int) -> dict:
-    m, _ = sweep.designs(vj.FreeMassDrill(), **{param: values})
+def _series(param: str, values, orbits: int, discard: int, impacts: int, seed: int,
+            base: vj.FreeMassDrill) -> dict:
+    m, _ = sweep.designs(base, **{param: values})
     z0 = sweep.initial_states(m, orbits, seed=seed)
     z0 = z0[:, None, :] if z0.ndim == 2 else z0
     t0 = time.perf_counter()
@@ -80,6 +84,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--impacts", type=int, default=None, help="[4000; quick 600]")
     ap.add_argument("--out", default="results/scaling")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--mass-ratio", type=float, default=20.0,
+                    help="μ of the u0 and f series [20: the ball keeps bouncing; at the seed's "
+                         "200 it ends hopping, where the hop cycle is selected at rounding level]")
     args = ap.parse_args(argv)
     q = args.quick
     n = args.n or (5 if q else 10)
@@ -88,11 +95,13 @@ def main(argv=None) -> dict:
     impacts = args.impacts or (600 if q else 4000)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    res = {"orbits": orbits, "discard": discard, "impacts": impacts, "series": {}}
+    base = vj.FreeMassDrill(mass_ratio=args.mass_ratio)
+    res = {"orbits": orbits, "discard": discard, "impacts": impacts, "series": {},
+           "base_model": base.to_dict()}
     for param, vals in (("u0", np.geomspace(2.5e-6, 40e-6, n)),
                         ("frequency", np.geomspace(5e3, 80e3, n)),
-                        ("mass_ratio", np.geomspace(20.0, 1000.0, n))):
-        s = _series(param, vals, orbits, discard, impacts, args.seed)
+                        ("mass_ratio", np.geomspace(2.0, 50.0, n))):
+        s = _series(param, vals, orbits, discard, impacts, args.seed, base)
         res["series"][param] = s
         print(f"[scaling] power ∝ {param}^{s['slope']:.3f} ± {s['slope_ci']:.3f} "
               f"({n} values x {orbits} orbits, {s['seconds']:.1f} s); psi from "
@@ -113,7 +122,8 @@ def main(argv=None) -> dict:
     ax.set_xlabel("parameter / its smallest value")
     ax.set_ylabel("power into the stem / its value there")
     ax.legend(fontsize=8)
-    ax.set_title("power against u0, f and μ (others: the seed's example)")
+    ax.set_title(f"power against u0, f and μ (μ = {base.mass_ratio:g} for the first two;"
+                 " others: the seed's example)", fontsize=9)
     ax2.set_xscale("log")
     ax2.set_xlabel("u0Ω²/g (plunger acceleration / gravity)")
     ax2.set_ylabel("Ψ = P / (pressing force · u0Ω)")

@@ -111,7 +111,7 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     n = args.n or (12 if args.quick else 40)
     ics = args.ics or (3 if args.quick else 6)
-    discard = args.discard or (300 if args.quick else 2000)
+    discard = args.discard if args.discard is not None else (300 if args.quick else 2000)
     if n < 2 or ics < 1 or discard < 0:
         ap.error("need --n >= 2, --ics >= 1, --discard >= 0")
     out = Path(args.out)

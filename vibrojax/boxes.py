@@ -40,8 +40,9 @@ never depend on chunking, sharding or call order.
 
 from __future__ import annotations
 
+import itertools
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -53,19 +54,26 @@ from scipy.stats import qmc
 
 __all__ = [
     "MAX_DEPTH",
+    "Adaptive",
     "BoxFaces",
     "BoxGrid",
     "BoxSet",
     "MonteCarlo",
+    "Outer",
     "PointStrategy",
     "QuasiMonteCarlo",
     "UniformGrid",
+    "adaptive",
     "as_strategy",
     "box_faces",
     "monte_carlo",
+    "neighbours",
+    "outer",
     "quasi_monte_carlo",
     "strategy_from_dict",
+    "touching_groups",
     "uniform_grid",
+    "unique_keys",
 ]
 
 #: Deepest grid whose keys fit in int64 (with -1 reserved for "no box").
@@ -94,6 +102,13 @@ def _check_depth(depth: Any) -> int:
     if not 0 <= depth <= MAX_DEPTH:
         raise ValueError(f"depth must be in [0, {MAX_DEPTH}], got {depth}")
     return int(depth)
+
+
+def unique_keys(a: np.ndarray) -> np.ndarray:
+    """Sorted unique values of a 1-D array, by sorting (numpy 2's hash-based unique is many times
+    slower on large int64 arrays)."""
+    a = np.sort(a)
+    return a[np.concatenate([[True], a[1:] != a[:-1]])] if a.size else a
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -269,12 +284,19 @@ class BoxSet:
             k = np.zeros(0, dtype=np.int64)
         if k.ndim != 1 or not np.issubdtype(k.dtype, np.integer):
             raise ValueError(f"keys must be a 1-D integer array, got {k.dtype} {k.shape}")
-        k = np.unique(k.astype(np.int64))
+        k = unique_keys(k.astype(np.int64))
         if k.size and (k[0] < 0 or k[-1] >= np.int64(1) << depth):
             raise ValueError(f"keys out of range [0, 2**{depth}) for depth {depth}")
         self.grid = grid
         self.depth = depth
         self.keys = _readonly(k)
+
+    @classmethod
+    def _trusted(cls, grid: BoxGrid, depth: int, keys: np.ndarray) -> BoxSet:
+        """A collection from keys already sorted, unique, int64 and in range (no checks)."""
+        self = cls.__new__(cls)
+        self.grid, self.depth, self.keys = grid, depth, _readonly(keys)
+        return self
 
     @classmethod
     def full(cls, grid: BoxGrid, depth: int) -> BoxSet:
@@ -342,7 +364,10 @@ class BoxSet:
 
     def select(self, which: np.ndarray) -> BoxSet:
         """The sub-collection given by a boolean mask or an index array into :attr:`keys`."""
-        return BoxSet(self.grid, self.depth, self.keys[np.asarray(which)])
+        which = np.asarray(which)
+        if which.dtype == np.bool_ and which.shape == self.keys.shape:  # stays sorted
+            return BoxSet._trusted(self.grid, self.depth, self.keys[which])
+        return BoxSet(self.grid, self.depth, self.keys[which])
 
     def _compatible(self, other: BoxSet) -> None:
         if not isinstance(other, BoxSet):
@@ -388,7 +413,72 @@ class BoxSet:
         p = self.grid.shifts(self.depth + 1)[i]
         low = self.keys & ((np.int64(1) << p) - 1)
         base = ((self.keys >> p) << (p + 1)) | low
-        return BoxSet(self.grid, self.depth + 1, np.concatenate([base, base | (np.int64(1) << p)]))
+        children = np.sort(np.concatenate([base, base | (np.int64(1) << p)]))
+        return BoxSet._trusted(self.grid, self.depth + 1, children)
+
+
+def neighbours(boxes: BoxSet, idx: np.ndarray, periodic: np.ndarray | None = None
+               ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """The boxes of ``boxes`` that touch the boxes ``idx`` (positions in ``boxes``): per
+    offset in ``{-1, 0, 1}^n`` other than 0, yield ``(rows into idx, positions in boxes)``
+    of the neighbours that are in the collection. ``periodic`` (per dimension, default
+    the grid's) says which coordinates wrap."""
+    grid, d = boxes.grid, boxes.depth
+    per = grid.periodic if periodic is None else np.asarray(periodic, dtype=bool)
+    J = grid.unravel(boxes.keys[np.asarray(idx, dtype=np.int64)], d)
+    cells = grid.cells(d)
+    shifts = grid.shifts(d)
+    for off in itertools.product((-1, 0, 1), repeat=grid.ndim):
+        if not any(off):
+            continue
+        Jn = J + np.asarray(off)
+        Jn = np.where(per, np.mod(Jn, cells), Jn)
+        ok = np.all((Jn >= 0) & (Jn < cells), axis=1)
+        pos = boxes.index_of(np.sum(Jn[ok] << shifts, axis=1))
+        hit = pos >= 0
+        yield np.flatnonzero(ok)[hit], pos[hit]
+
+
+def touching_groups(boxes: BoxSet, sets: Sequence[Any], periodic: np.ndarray | None = None
+                    ) -> list[list[int]]:
+    """Groups of indices into ``sets`` (disjoint index arrays into ``boxes``) whose box
+    unions touch, transitively: connected components of the "a box of a touches a box of
+    b" graph, ordered by their first member. Two boxes of one depth touch when their
+    closures intersect: their multi-indices differ by at most one in every coordinate
+    (cyclically in the ``periodic`` dimensions, default the grid's)."""
+    n = len(boxes)
+    label = np.full(n, -1, dtype=np.int64)
+    members = []
+    for a, idx in enumerate(sets):
+        ia = np.unique(np.asarray(idx, dtype=np.int64))
+        if ia.size == 0 or ia[0] < 0 or ia[-1] >= n:
+            raise ValueError(f"set {a} must be a non-empty index array into {n} boxes")
+        if np.any(label[ia] >= 0):
+            raise ValueError(f"set {a} overlaps set {int(label[ia].max())}")
+        label[ia] = a
+        members.append(ia)
+    parent = list(range(len(members)))
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    if members:
+        idx = np.concatenate(members)
+        own = label[idx]
+        for rows, pos in neighbours(boxes, idx, periodic):
+            other = label[pos]
+            sel = (other >= 0) & (other != own[rows])
+            for a, b in set(zip(own[rows][sel].tolist(), other[sel].tolist(), strict=True)):
+                ra, rb = find(a), find(b)
+                if ra != rb:
+                    parent[max(ra, rb)] = min(ra, rb)
+    groups: dict[int, list[int]] = {}
+    for a in range(len(members)):
+        groups.setdefault(find(a), []).append(a)
+    return sorted(groups.values(), key=lambda g: g[0])
 
 
 # --------------------------------------------------------------------------- test points
@@ -559,12 +649,167 @@ class BoxFaces(_TemplateStrategy):
         return {"kind": "box_faces", "k": self.k}
 
 
+@dataclass(frozen=True)
+class Adaptive(PointStrategy):
+    """Test points that follow the map's Jacobian (after Junge 2000 and GAIO.jl's
+    ``AdaptiveBoxMap``): box ``b`` gets a tensor grid of ``m_j`` equally spaced points
+    along each dimension ``j``, from edge to edge (``linspace(-1, 1, m_j)``; the centre if
+    ``m_j = 1``), with
+
+        m_j = 1 + ceil( density * max_i |J_ij| w_j / w_i ),   J = Df(centre of b),
+
+    clipped to ``[min_per_dim, max_points]``, so that the images of neighbouring points lie
+    within ``1 / density`` box widths ``w_i`` of each other wherever ``f`` is close to its
+    linearisation over the box. A spacing of one box width (``density = 1``, Junge's
+    choice) can still step over the corner of a box that the image crosses; the default
+    ``density = 3`` with two points per dimension at least misses such corners only where
+    the image cuts them by less than about a third of a box width. When
+    ``prod m_j > max_points`` all ``m_j`` are scaled down by the same factor (the grid is
+    then coarser than that promise, in stretched boxes only). ``J`` comes from
+    ``jax.jvp`` of the map (one per dimension; a batched map works too); a non-finite
+    ``J`` (a map without a derivative there) gives the largest grid.
+
+    Unused slots of the fixed ``max_points`` per box carry the key ``INADMISSIBLE`` of
+    :mod:`vibrojax.setoriented`: they are not test points, and a transition matrix counts
+    only the box's grid points. Cost: ``max_points`` lanes per box are evaluated whatever
+    ``m``, so choose it near the largest grid the map needs.
+    """
+
+    max_points: int = 64
+    min_per_dim: int = 2
+    density: float = 3.0
+
+    def __post_init__(self) -> None:
+        _positive_int("max_points", self.max_points)
+        _positive_int("min_per_dim", self.min_per_dim)
+        if not (np.isfinite(self.density) and self.density > 0):
+            raise ValueError(f"density must be a positive number, got {self.density!r}")
+        object.__setattr__(self, "density", float(self.density))
+
+    def count(self, n: int) -> int:
+        if self.min_per_dim**n > self.max_points:
+            raise ValueError(
+                f"min_per_dim**n = {self.min_per_dim**n} exceeds max_points {self.max_points}"
+            )
+        return self.max_points
+
+    def unit_points(self, keys: jax.Array, depth: jax.Array, n: int) -> jax.Array:
+        raise ValueError("Adaptive test points depend on the map; the engine places them")
+
+    def grid_points(self, jac: jax.Array, width: Any) -> tuple[jax.Array, jax.Array]:
+        """Relative points ``(B, max_points, n)`` in ``[-1, 1]^n`` and which of them are
+        used ``(B, max_points)``, for Jacobians ``jac`` ``(B, n, n)`` at the box centres."""
+        n = jac.shape[-1]
+        w = jnp.asarray(width, dtype=jac.dtype)
+        stretch = jnp.max(jnp.abs(jac) * w[None, None, :] / w[None, :, None], axis=1)
+        stretch = self.density * stretch
+        stretch = jnp.where(jnp.isfinite(stretch), stretch, float(self.max_points))
+        m = jnp.clip(1 + jnp.ceil(stretch * (1 - 1e-12)), self.min_per_dim, self.max_points)
+        total = jnp.prod(m, axis=1, keepdims=True)
+        shrink = jnp.minimum(1.0, (self.max_points / total) ** (1.0 / n))
+        m = jnp.maximum(jnp.floor(m * shrink * (1 + 1e-12)), self.min_per_dim)
+        m = m.astype(jnp.int32)
+        slot = jnp.arange(self.max_points, dtype=jnp.int32)[None, :]
+        stride = jnp.cumprod(jnp.concatenate([jnp.ones_like(m[:, :1]), m[:, :-1]], 1), axis=1)
+        digit = (slot[:, :, None] // stride[:, None, :]) % m[:, None, :]
+        u = 2 * digit.astype(jac.dtype) / jnp.maximum(m - 1, 1)[:, None, :].astype(jac.dtype) - 1
+        u = jnp.where(m[:, None, :] == 1, 0.0, u)
+        return u, slot < jnp.prod(m, axis=1)[:, None]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": "adaptive", "max_points": self.max_points,
+                "min_per_dim": self.min_per_dim, "density": self.density}
+
+
+#: How an :class:`Outer` box map bounds the image of a box.
+OUTER_BOUNDS = ("corners", "interval")
+
+
+@dataclass(frozen=True)
+class Outer:
+    """An outer box map: the image of a box is a rectangle enclosing ``f(box)``, and every
+    box of the grid that meets the rectangle is hit (GAIO.jl's ``PointDiscretizedBoxMap``
+    with corner points, CMGDB's padded corner map, or an interval enclosure).
+
+    Args:
+        bound: ``"corners"``: the bounding box of the images of the lattice
+            ``linspace(-1, 1, k)^n`` of the box (``k = 2``: its corners), widened by
+            ``pad`` box widths and, with ``curvature``, by the interpolation bound below;
+            ``"interval"``: the interval enclosure of ``f`` over the box
+            (:func:`vibrojax.interval.enclosure`; ``f`` must be written in the primitives
+            it supports: arithmetic, powers, exp, log, sin, ...; no branches).
+        k: lattice points per dimension for ``"corners"`` (``k^n`` images per box).
+        pad: widening in box widths (default 1 for ``"corners"`` without ``curvature``,
+            as CMGDB pads; else 0).
+        curvature: optional ``(n, n)`` bounds ``M_ij >= sup |d^2 f_i / dx_j^2|`` over the
+            domain (a number means all entries). The multilinear interpolant of the lattice
+            values is a convex combination of them, and differs from ``f`` on a lattice
+            cell by at most ``e_i = sum_j M_ij h_j^2 / 8`` (``h_j`` the cell width), so
+            ``[min - e, max + e]`` over the lattice images encloses ``f(box)``: rigorous
+            for a ``C^2`` map given a true ``M``.
+
+    Guarantees: with ``"interval"``, or ``"corners"`` with a true ``curvature``, the hit
+    boxes contain the whole image of each box (rounding is accounted for by widening
+    every bound by a few ulps), so a covering cannot lose the set. Padded corners without
+    ``curvature`` are a heuristic that holds once boxes are small compared with the
+    scale on which ``f`` bends (CMGDB's choice). Neither holds for a discontinuous map
+    (the drill at grazing): the image of a box that straddles a discontinuity is not near
+    its corners' images.
+    """
+
+    bound: str = "corners"
+    k: int = 2
+    pad: float | None = None
+    curvature: Any = None
+
+    def __post_init__(self) -> None:
+        if self.bound not in OUTER_BOUNDS:
+            raise ValueError(f"bound must be one of {OUTER_BOUNDS}, got {self.bound!r}")
+        _positive_int("k", self.k, minimum=2)
+        if self.pad is None:
+            default = 1.0 if self.bound == "corners" and self.curvature is None else 0.0
+            object.__setattr__(self, "pad", default)
+        if not (np.isfinite(self.pad) and self.pad >= 0):
+            raise ValueError(f"pad must be a finite number >= 0, got {self.pad!r}")
+        object.__setattr__(self, "pad", float(self.pad))
+        if self.curvature is not None:
+            if self.bound != "corners":
+                raise ValueError("curvature applies to bound='corners' only")
+            M = np.asarray(self.curvature, dtype=np.float64)
+            if not (np.all(np.isfinite(M)) and np.all(M >= 0)) or M.ndim > 2:
+                raise ValueError(f"curvature must be finite, >= 0, scalar or (n, n), got {M}")
+            object.__setattr__(self, "curvature", tuple(map(tuple, np.atleast_2d(M).tolist())))
+
+    def lattice(self, n: int) -> np.ndarray:
+        """The relative lattice ``(k^n, n)`` in ``[-1, 1]^n`` whose images are bounded."""
+        a = np.linspace(-1.0, 1.0, self.k)
+        return np.stack(np.meshgrid(*([a] * n), indexing="ij"), axis=-1).reshape(-1, n)
+
+    def interpolation_error(self, width: np.ndarray) -> np.ndarray:
+        """``e_i = sum_j M_ij h_j^2 / 8`` for boxes of widths ``width`` (zeros without
+        ``curvature``)."""
+        n = width.size
+        if self.curvature is None:
+            return np.zeros(n)
+        M = np.broadcast_to(np.asarray(self.curvature, dtype=np.float64), (n, n))
+        h = width / (self.k - 1)
+        return M @ (h**2) / 8.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": "outer", "bound": self.bound, "k": self.k, "pad": self.pad,
+                "curvature": None if self.curvature is None else [list(r) for r in self.curvature]}
+
+
 uniform_grid = UniformGrid
 monte_carlo = MonteCarlo
+adaptive = Adaptive
+outer = Outer
 quasi_monte_carlo = QuasiMonteCarlo
 box_faces = BoxFaces
 
-_KINDS: dict[str, type[PointStrategy]] = {
+_KINDS: dict[str, type] = {
+    "adaptive": Adaptive,
+    "outer": Outer,
     "uniform_grid": UniformGrid,
     "monte_carlo": MonteCarlo,
     "quasi_monte_carlo": QuasiMonteCarlo,
@@ -572,18 +817,19 @@ _KINDS: dict[str, type[PointStrategy]] = {
 }
 
 
-def as_strategy(points: int | PointStrategy) -> PointStrategy:
+def as_strategy(points: int | PointStrategy | Outer) -> PointStrategy | Outer:
     """``points`` as a strategy: an int ``k`` means ``MonteCarlo(k)``."""
-    if isinstance(points, PointStrategy):
+    if isinstance(points, (PointStrategy, Outer)):
         return points
     if isinstance(points, (int, np.integer)) and not isinstance(points, (bool, np.bool_)):
         return MonteCarlo(int(points))
     raise ValueError(
-        f"points must be an int (Monte Carlo points per box) or a PointStrategy, got {points!r}"
+        f"points must be an int (Monte Carlo points per box), a PointStrategy or Outer, "
+        f"got {points!r}"
     )
 
 
-def strategy_from_dict(d: dict[str, Any]) -> PointStrategy:
+def strategy_from_dict(d: dict[str, Any]) -> PointStrategy | Outer:
     """Inverse of ``PointStrategy.to_dict``."""
     d = dict(d)
     kind = d.pop("kind", None)

@@ -73,7 +73,15 @@ import numpy as np
 import scipy.stats
 from jax import lax
 
-from vibrojax.boxes import BoxSet, MonteCarlo, PointStrategy, as_strategy, device_key_dtype
+from vibrojax.boxes import (
+    BoxSet,
+    MonteCarlo,
+    PointStrategy,
+    as_strategy,
+    device_key_dtype,
+    neighbours,
+)
+from vibrojax.boxes import touching_groups as box_touching_groups
 from vibrojax.models.free_mass import FreeMassDrill, Status, impact_map
 from vibrojax.setoriented import map_test_points
 from vibrojax.transfer import TransferOperator, invariant_measure
@@ -701,25 +709,6 @@ def drill_lyapunov(
 # --------------------------------------------------------------------------- merging
 
 
-def _neighbour_index(boxes: BoxSet, idx: np.ndarray, periodic: np.ndarray):
-    """For boxes ``idx`` of ``boxes``: per offset in {−1, 0, 1}^n \\ {0}, the positions in
-    ``boxes`` of the neighbours that exist (yields (rows into idx, positions))."""
-    grid, d = boxes.grid, boxes.depth
-    J = grid.unravel(boxes.keys[idx], d)
-    cells = grid.cells(d)
-    shifts = grid.shifts(d)
-    for off in itertools.product((-1, 0, 1), repeat=grid.ndim):
-        if not any(off):
-            continue
-        Jn = J + np.asarray(off)
-        Jn = np.where(periodic, np.mod(Jn, cells), Jn)
-        ok = np.all((Jn >= 0) & (Jn < cells), axis=1)
-        keys = np.sum(Jn[ok] << shifts, axis=1)
-        pos = boxes.index_of(keys)
-        hit = pos >= 0
-        yield np.flatnonzero(ok)[hit], pos[hit]
-
-
 def _periodic_flags(boxes: BoxSet, periodic_dims: Sequence[int] | None) -> np.ndarray:
     n = boxes.grid.ndim
     if periodic_dims is None:
@@ -739,39 +728,7 @@ def touching_groups(boxes: BoxSet, atts: Sequence[Any],
     """
     if not isinstance(boxes, BoxSet):
         raise ValueError(f"boxes must be a BoxSet, got {type(boxes).__name__}")
-    n = len(boxes)
-    label = np.full(n, -1, dtype=np.int64)
-    members = []
-    for a, idx in enumerate(atts):
-        ia = np.unique(np.asarray(idx, dtype=np.int64))
-        if ia.size == 0 or ia[0] < 0 or ia[-1] >= n:
-            raise ValueError(f"attractor {a} must be a non-empty index array into {n} boxes")
-        if np.any(label[ia] >= 0):
-            raise ValueError(f"attractor {a} overlaps attractor {int(label[ia].max())}")
-        label[ia] = a
-        members.append(ia)
-    parent = list(range(len(members)))
-
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    if members:
-        idx = np.concatenate(members)
-        own = label[idx]
-        for rows, pos in _neighbour_index(boxes, idx, _periodic_flags(boxes, periodic_dims)):
-            other = label[pos]
-            sel = (other >= 0) & (other != own[rows])
-            for a, b in set(zip(own[rows][sel].tolist(), other[sel].tolist(), strict=True)):
-                ra, rb = find(a), find(b)
-                if ra != rb:
-                    parent[max(ra, rb)] = min(ra, rb)
-    groups: dict[int, list[int]] = {}
-    for a in range(len(members)):
-        groups.setdefault(find(a), []).append(a)
-    return sorted(groups.values(), key=lambda g: g[0])
+    return box_touching_groups(boxes, atts, _periodic_flags(boxes, periodic_dims))
 
 
 def merge_touching(boxes: BoxSet, atts: Sequence[Any],
@@ -790,7 +747,7 @@ def _dilate(boxes: BoxSet, idx: np.ndarray, periodic: np.ndarray) -> np.ndarray:
     """Boolean mask over ``boxes``: ``idx`` and every box touching one of them."""
     mask = np.zeros(len(boxes), dtype=bool)
     mask[idx] = True
-    for _, pos in _neighbour_index(boxes, idx, periodic):
+    for _, pos in neighbours(boxes, idx, periodic):
         mask[pos] = True
     return mask
 

@@ -57,13 +57,16 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from vibrojax.boxes import (
+    Adaptive,
     BoxGrid,
     BoxSet,
     MonteCarlo,
+    Outer,
     PointStrategy,
     as_strategy,
     check_device_depth,
     device_key_dtype,
+    unique_keys,
 )
 from vibrojax.io import load_boxes, load_header, result_paths, save_boxes
 
@@ -71,11 +74,15 @@ __all__ = [
     "DEFAULT_CHUNK",
     "INADMISSIBLE",
     "BoxMap",
+    "OuterBoxMap",
+    "box_map",
+    "index_table",
     "is_batched",
     "lookup",
     "lookup_table",
     "map_test_points",
     "observables_of",
+    "rect_cells",
     "relative_attractor",
     "unstable_set",
 ]
@@ -114,6 +121,49 @@ def observables_of(f: Map) -> tuple[str, ...]:
     return tuple(names)
 
 
+def _check_map(f: Map, n: int) -> None:
+    """ValueError unless ``f`` maps states of dimension ``n`` as the engine expects (point
+    or batched, with ``f.observables`` and ``f.admissible`` as declared)."""
+    batched = is_batched(f)
+    names = observables_of(f)
+    fdt = jnp.result_type(float)
+    shape = (2, n) if batched else (n,)
+    out = jax.eval_shape(f, jax.ShapeDtypeStruct(shape, fdt))
+    kind = "a batched map" if batched else "f"
+    if names:
+        vshape = shape[:-1] + (len(names),)
+        if not (isinstance(out, tuple) and len(out) == 2 and out[1].shape == vshape):
+            raise ValueError(
+                f"{kind} with observables {names} must return (images, values "
+                f"of shape {vshape}), it returns {out}"
+            )
+        out = out[0]
+    if getattr(out, "shape", None) != shape:
+        raise ValueError(f"{kind} must map shape {shape} to {shape}, it returns {out}")
+    admissible = getattr(f, "admissible", None)
+    if admissible is not None:
+        ok = jax.eval_shape(admissible, jax.ShapeDtypeStruct((2, n), fdt))
+        if getattr(ok, "shape", None) != (2,) or ok.dtype != jnp.bool_:
+            raise ValueError(f"f.admissible must map shape (2, {n}) to (2,) bool, got {ok}")
+
+
+def _images(f: Map, x: jax.Array) -> jax.Array:
+    """Images ``(M, n)`` of the states ``x`` ``(M, n)`` (vmapped for a point map; the
+    observables, if any, dropped)."""
+    out = f(x) if is_batched(f) else jax.vmap(f)(x)
+    return out[0] if observables_of(f) else out
+
+
+def _jacobians(f: Map, x: jax.Array) -> jax.Array:
+    """Jacobians ``(M, n, n)`` of ``f`` at the states ``x`` ``(M, n)``, ``J[m, i, j] =
+    d f_i / d x_j``: one forward-mode product per dimension, so a batched map (rows
+    independent) works as well as a point map."""
+    n = x.shape[-1]
+    cols = [jax.jvp(lambda y: _images(f, y), (x,), (jnp.zeros_like(x).at[:, j].set(1.0),))[1]
+            for j in range(n)]
+    return jnp.stack(cols, axis=-1)
+
+
 class BoxMap:
     """A map ``f`` acting on boxes through test points.
 
@@ -144,30 +194,15 @@ class BoxMap:
         if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
             raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
         n = grid.ndim
+        _check_map(f, n)
         self.batched = is_batched(f)
         self.observables = observables_of(f)
-        fdt = jnp.result_type(float)
-        shape = (2, n) if self.batched else (n,)
-        out = jax.eval_shape(f, jax.ShapeDtypeStruct(shape, fdt))
-        kind = "a batched map" if self.batched else "f"
-        if self.observables:
-            vshape = shape[:-1] + (len(self.observables),)
-            if not (isinstance(out, tuple) and len(out) == 2 and out[1].shape == vshape):
-                raise ValueError(
-                    f"{kind} with observables {self.observables} must return (images, values "
-                    f"of shape {vshape}), it returns {out}"
-                )
-            out = out[0]
-        if getattr(out, "shape", None) != shape:
-            raise ValueError(f"{kind} must map shape {shape} to {shape}, it returns {out}")
         self.admissible = getattr(f, "admissible", None)
-        if self.admissible is not None:
-            ok = jax.eval_shape(self.admissible, jax.ShapeDtypeStruct((2, n), fdt))
-            if getattr(ok, "shape", None) != (2,) or ok.dtype != jnp.bool_:
-                raise ValueError(f"f.admissible must map shape (2, {n}) to (2,) bool, got {ok}")
         self.f = f
         self.grid = grid
         self.points = as_strategy(points)
+        if isinstance(self.points, Outer):
+            raise ValueError("an Outer box map is an OuterBoxMap (see box_map)")
         self.k = self.points.count(n)
         devices = jax.devices()
         self.n_devices = len(devices)
@@ -237,6 +272,11 @@ class BoxMap:
         (the selection step, ``B intersect F(B)``)."""
         if len(boxes) == 0:
             return np.zeros(0, dtype=bool)
+        if boxes.depth <= DENSE_DEPTH:  # flag the image boxes in a dense table
+            mark = jnp.zeros((1 << boxes.depth) + 1, dtype=bool)
+            for _, _, tk, _ in self.image_chunks(boxes):
+                mark = _mark_dense(mark, tk)
+            return np.asarray(mark)[boxes.keys]
         table = lookup_table(boxes)
         hit = jnp.zeros(table.size, dtype=bool)
         for _, _, tk, _ in self.image_chunks(boxes):
@@ -250,7 +290,281 @@ class BoxMap:
             s = np.asarray(_sort(tk)).astype(np.int64)
             first = np.concatenate([[True], s[1:] != s[:-1]])
             parts.append(s[first & (s >= 0)])
-        return np.unique(np.concatenate(parts))
+        return unique_keys(np.concatenate(parts))
+
+
+#: Collections at depths up to this mark hit boxes in a dense table of ``2**depth`` flags
+#: (and look up box indices in one of ``2**depth`` int32): O(1) per image instead of a
+#: binary search; deeper ones sort and search.
+DENSE_DEPTH = 24
+#: Cells enumerated per host step by :class:`OuterBoxMap` (memory stays bounded).
+CELL_CHUNK = 2**22
+
+
+class OuterBoxMap:
+    """A map ``f`` acting on boxes through enclosures of their images (see
+    :class:`~vibrojax.boxes.Outer`): box ``b`` hits every box of the grid that meets the
+    rectangle ``R(b)`` enclosing ``f(b)``.
+
+    The rectangles are computed on the device in batches of boxes (the lattice images, or
+    the interval enclosure); the cells of each rectangle are enumerated on the host.
+    Rectangles are clipped to the domain (periodic dimensions wrap); a rectangle with a
+    non-finite bound, or none of whose lattice points is admissible (``f.admissible``),
+    is empty (the box has no known image).
+
+    Args:
+        f: the map, as for :class:`BoxMap` (``"interval"`` needs a point map).
+        grid: the domain.
+        mode: the :class:`~vibrojax.boxes.Outer` description.
+        chunk: lattice images per device call.
+    """
+
+    def __init__(self, f: Map, grid: BoxGrid, mode: Outer, *, chunk: int = DEFAULT_CHUNK) -> None:
+        if not isinstance(grid, BoxGrid):
+            raise ValueError(f"grid must be a BoxGrid, got {type(grid).__name__}")
+        if not isinstance(mode, Outer):
+            raise ValueError(f"mode must be an Outer, got {mode!r}")
+        if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+            raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+        n = grid.ndim
+        _check_map(f, n)
+        self.f, self.grid, self.points = f, grid, mode
+        self.observables: tuple[str, ...] = ()
+        if mode.bound == "interval" and (
+            is_batched(f) or observables_of(f) or getattr(f, "admissible", None)
+        ):
+            raise ValueError("bound='interval' needs a plain point map (n,) -> (n,)")
+        per_box = 1 if mode.bound == "interval" else mode.k**n
+        self.n_devices = len(jax.devices())
+        b = max(1, -(-int(chunk) // per_box))
+        self.batch = -(-b // self.n_devices) * self.n_devices
+        self._kernel = _compiled_outer(f, grid, mode)
+
+    def rects(self, boxes: BoxSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per box of ``boxes``: the first cell index ``(N, n)`` of its image rectangle,
+        the rectangle's extent in cells ``(N, n)`` (0 for an empty image), and whether the
+        enclosure reaches outside the domain ``(N,)``."""
+        if boxes.grid != self.grid:
+            raise ValueError(f"boxes live on {boxes.grid!r}, the map on {self.grid!r}")
+        check_device_depth(boxes.depth)
+        dt = device_key_dtype()
+        d = boxes.depth
+        params = (self.grid.shifts(d).astype(dt), self.grid.cells(d).astype(dt),
+                  self.grid.width(d), self.points.interpolation_error(self.grid.width(d)))
+        n, N = self.grid.ndim, len(boxes)
+        # small collections run in smaller power-of-two batches (each compiles once)
+        B = min(self.batch, max(MIN_TABLE, 1 << max(N - 1, 1).bit_length()))
+        first = np.zeros((N, n), np.int64)
+        ext = np.zeros((N, n), np.int64)
+        out = np.zeros(N, bool)
+        pending = []
+        for start in range(0, N, B):
+            part = boxes.keys[start : start + B]
+            keys = np.full(B, part[0] if part.size else 0, dtype=dt)
+            keys[: part.size] = part
+            pending.append((start, part.size, self._kernel(jnp.asarray(keys), *params)))
+        for start, m, res in pending:
+            lo, e, o = (np.asarray(a)[:m] for a in res)
+            first[start : start + m], ext[start : start + m], out[start : start + m] = lo, e, o
+        return first, ext, out
+
+    def cells(self, boxes: BoxSet) -> Iterator[tuple[int, int, np.ndarray]]:
+        """Yield ``(r0, r1, keys)``: the keys of the cells met by the image rectangles of
+        boxes ``r0..r1-1`` (see :func:`rect_cells`)."""
+        first, ext, _ = self.rects(boxes)
+        yield from rect_cells(self.grid, boxes.depth, first, ext)
+
+    def hits(self, boxes: BoxSet) -> np.ndarray:
+        """Boolean mask over ``boxes``: which of them meet an image rectangle."""
+        if len(boxes) == 0:
+            return np.zeros(0, dtype=bool)
+        if boxes.depth <= DENSE_DEPTH:
+            return _covered(boxes, *self.rects(boxes)[:2])
+        return _hit_mask(boxes, (k for _, _, k in self.cells(boxes)))
+
+    def image_keys(self, boxes: BoxSet) -> np.ndarray:
+        """Sorted unique keys of all boxes met by the image rectangles of ``boxes``."""
+        parts = [np.zeros(0, np.int64)] + [unique_keys(k) for _, _, k in self.cells(boxes)]
+        return unique_keys(np.concatenate(parts))
+
+
+def _compiled_outer(f: Map, grid: BoxGrid, mode: Outer) -> Callable:
+    """``jit(_outer_rects)`` for ``(f, grid, mode)``, from the kernel cache of
+    :func:`_compiled` (the interval enclosure is built once per entry)."""
+    key = ("outer", _map_key(f), grid, mode)
+    if key not in _KERNELS:
+        enclose = None
+        if mode.bound == "interval":
+            from vibrojax.interval import enclosure
+
+            enclose = enclosure(f, grid.ndim)
+        _KERNELS[key] = (f, jax.jit(partial(_outer_rects, f, grid, mode, enclose)))
+        if len(_KERNELS) > _KERNELS_MAX:
+            _KERNELS.popitem(last=False)
+    _KERNELS.move_to_end(key)
+    return _KERNELS[key][1]
+
+
+def _outer_rects(f, grid: BoxGrid, mode: Outer, enclose, keys, shifts, cells, width, err):
+    """Image rectangles of the boxes ``keys`` in cell indices: first cell, extent, and
+    whether the enclosure leaves the domain (see :class:`OuterBoxMap`)."""
+    n = grid.ndim
+    fdt = jnp.result_type(float)
+    if enclose is None:
+        u = jnp.broadcast_to(jnp.asarray(mode.lattice(n), fdt), (keys.shape[0], mode.k**n, n))
+        x = _place(grid, keys, shifts, cells, width, u)
+        y = _images(f, x.reshape(-1, n)).reshape(x.shape)
+        admissible = getattr(f, "admissible", None)
+        ok = jnp.all(jnp.isfinite(y), axis=-1)
+        if admissible is not None:
+            ok = ok & admissible(x.reshape(-1, n)).reshape(ok.shape)
+        lo = jnp.min(jnp.where(ok[..., None], y, jnp.inf), axis=1)
+        hi = jnp.max(jnp.where(ok[..., None], y, -jnp.inf), axis=1)
+        empty = ~jnp.any(ok, axis=1)
+    else:
+        u = jnp.ones((keys.shape[0], 1, n), fdt)
+        blo = _place(grid, keys, shifts, cells, width, -u)[:, 0]
+        bhi = _place(grid, keys, shifts, cells, width, u)[:, 0]
+        lo, hi = enclose(blo, bhi)
+        empty = ~jnp.all(jnp.isfinite(lo) & jnp.isfinite(hi), axis=1)
+    lower = jnp.asarray(grid.lower, fdt)
+    upper = jnp.asarray(grid.upper, fdt)
+    w = jnp.asarray(width, fdt)
+    # widen by the padding, the interpolation bound and a few ulps for the rounding here
+    slack = 8 * jnp.finfo(fdt).eps * (jnp.abs(lo) + jnp.abs(hi) + jnp.abs(lower) + jnp.abs(upper))
+    lo = lo - mode.pad * w - jnp.asarray(err, fdt) - slack
+    hi = hi + mode.pad * w + jnp.asarray(err, fdt) + slack
+    qlo = jnp.floor((lo - lower) / w)
+    qhi = jnp.floor((hi - lower) / w)
+    c = jnp.asarray(cells).astype(fdt)
+    per = jnp.asarray(grid.periodic)
+    outside = jnp.any(~per & ((qlo < 0) | (qhi >= c)), axis=1)
+    empty = empty | jnp.any(~per & ((qhi < 0) | (qlo >= c)), axis=1)
+    first = jnp.where(per, jnp.mod(qlo, c), jnp.clip(qlo, 0, c - 1))
+    last = jnp.where(per, qlo + jnp.minimum(qhi - qlo, c - 1), jnp.clip(qhi, 0, c - 1))
+    ext = jnp.where(per, last - qlo + 1, last - first + 1)
+    ext = jnp.where(empty[:, None], 0, ext)
+    dt = device_key_dtype()
+    first = jnp.where(empty[:, None], 0, first)
+    return first.astype(dt), ext.astype(dt), outside & ~empty
+
+
+def rect_cells(grid: BoxGrid, depth: int, first: np.ndarray, ext: np.ndarray
+               ) -> Iterator[tuple[int, int, np.ndarray]]:
+    """Enumerate the cells of the rectangles ``[first, first + ext)`` (cell indices,
+    periodic dimensions wrapped) in row order: yield ``(r0, r1, keys)``, the keys of the
+    cells of rectangles ``r0..r1-1`` one rectangle after the other (each rectangle's in
+    C order, so increasing unless it wraps), in pieces of about ``CELL_CHUNK`` cells.
+
+    Rectangles of one shape are enumerated together by broadcasting their first cells
+    against that shape's offsets (typically a few dozen shapes per collection)."""
+    n = grid.ndim
+    shifts, cells = grid.shifts(depth), grid.cells(depth)
+    count = np.prod(ext, axis=1)
+    ends = np.cumsum(count)
+    r0 = 0
+    while r0 < len(count):
+        base = int(ends[r0 - 1]) if r0 else 0
+        r1 = max(int(np.searchsorted(ends, base + CELL_CHUNK, side="right")), r0 + 1)
+        e, c = ext[r0:r1], count[r0:r1]
+        start = np.cumsum(c) - c
+        keys = np.empty(int(c.sum()), np.int64)
+        code = np.zeros(r1 - r0, np.int64)  # one integer per rectangle shape
+        for i in range(n):
+            code = code * (int(e[:, i].max()) + 1) + e[:, i]
+        shapes = unique_keys(code)
+        which = np.searchsorted(shapes, code)
+        order = np.argsort(which.astype(np.int16 if shapes.size < 2**15 else np.int64),
+                           kind="stable")
+        bounds = np.searchsorted(which[order], np.arange(shapes.size + 1))
+        for g in range(shapes.size):
+            rows = order[bounds[g] : bounds[g + 1]]
+            shape = e[rows[0]]
+            if np.prod(shape) == 0:
+                continue
+            offs = np.stack(np.meshgrid(*[np.arange(v) for v in shape], indexing="ij"), -1)
+            offs = offs.reshape(-1, n)
+            k = np.zeros((rows.size, offs.shape[0]), np.int64)
+            for i in range(n):
+                j = first[r0 + rows, i][:, None] + offs[None, :, i]
+                if grid.periodic[i]:
+                    j %= cells[i]
+                k |= j << shifts[i]
+            keys[start[rows][:, None] + np.arange(offs.shape[0])[None, :]] = k
+        yield r0, r1, keys
+        r0 = r1
+
+
+def _covered(boxes: BoxSet, first: np.ndarray, ext: np.ndarray) -> np.ndarray:
+    """Which boxes of ``boxes`` meet a rectangle ``[first, first + ext)`` (cell indices):
+    a dense difference array over the grid (``+-1`` at the ``2^n`` corners of each
+    rectangle) summed along every axis and read at the boxes, O(rectangles 2^n + n 2^depth)
+    (int32: no cell is covered by 2^31 rectangles)."""
+    grid, depth = boxes.grid, boxes.depth
+    n = grid.ndim
+    cells = grid.cells(depth)
+    live = np.all(ext > 0, axis=1)
+    lo, hi = first[live], first[live] + ext[live]
+    for i in range(n):  # split rectangles that wrap around a periodic dimension
+        if not grid.periodic[i]:
+            continue
+        wrap = hi[:, i] > cells[i]
+        a, b = lo[wrap].copy(), hi[wrap].copy()
+        b[:, i] -= cells[i]
+        a[:, i] = 0
+        hi[wrap, i] = cells[i]
+        lo, hi = np.concatenate([lo, a]), np.concatenate([hi, b])
+    size = cells + 1
+    strides = np.concatenate([np.cumprod(size[::-1])[::-1][1:], [1]])
+    idx, sign = [], []
+    for corner in range(1 << n):
+        pick = [(corner >> i) & 1 for i in range(n)]
+        idx.append(sum(np.where(pick[i], hi[:, i], lo[:, i]) * strides[i] for i in range(n)))
+        sign.append(np.full(lo.shape[0], -1.0 if sum(pick) % 2 else 1.0))
+    diff = np.bincount(np.concatenate(idx), np.concatenate(sign), minlength=int(np.prod(size)))
+    cover = diff.astype(np.int32).reshape(tuple(size))
+    for i in range(n - 1):  # slab by slab: numpy's cumsum along a leading axis is slow
+        view = np.moveaxis(cover, i, 0)
+        for r in range(1, view.shape[0]):
+            np.add(view[r], view[r - 1], out=view[r])
+    np.cumsum(cover, axis=n - 1, out=cover)
+    return cover[tuple(grid.unravel(boxes.keys, depth).T)] > 0
+
+
+def _hit_mask(boxes: BoxSet, key_parts: Iterator[np.ndarray]) -> np.ndarray:
+    """Which boxes of ``boxes`` occur among the keys of ``key_parts`` (``-1`` ignored)."""
+    if boxes.depth <= DENSE_DEPTH:
+        mark = np.zeros((1 << boxes.depth) + 1, dtype=bool)
+        for k in key_parts:
+            mark[np.where(k >= 0, k, mark.size - 1)] = True
+        return mark[boxes.keys]
+    hit = np.zeros(len(boxes), dtype=bool)
+    for k in key_parts:
+        pos = boxes.index_of(unique_keys(k))
+        hit[pos[pos >= 0]] = True
+    return hit
+
+
+def index_table(boxes: BoxSet) -> np.ndarray | None:
+    """Dense int32 table ``key -> position in boxes`` (``-1``: not a box of the collection)
+    for depths up to ``DENSE_DEPTH``; None deeper (use ``boxes.index_of``)."""
+    if boxes.depth > DENSE_DEPTH:
+        return None
+    table = np.full(1 << boxes.depth, -1, dtype=np.int32)
+    table[boxes.keys] = np.arange(len(boxes), dtype=np.int32)
+    return table
+
+
+def box_map(f: Map, grid: BoxGrid, points: int | PointStrategy | Outer, *,
+            chunk: int = DEFAULT_CHUNK) -> BoxMap | OuterBoxMap:
+    """The box map the engine uses for ``points``: an :class:`OuterBoxMap` for an
+    :class:`~vibrojax.boxes.Outer`, else a sampled :class:`BoxMap` (test points: an int
+    for Monte Carlo, any :class:`~vibrojax.boxes.PointStrategy`, or
+    :class:`~vibrojax.boxes.Adaptive`)."""
+    points = as_strategy(points)
+    if isinstance(points, Outer):
+        return OuterBoxMap(f, grid, points, chunk=chunk)
+    return BoxMap(f, grid, points, chunk=chunk)
 
 
 #: Smallest lookup table; tables are padded to powers of two from here on, so the small
@@ -319,10 +633,19 @@ def map_test_points(
     admissible points among the box's ``k`` Monte Carlo points followed by
     ``(OVERSAMPLE - 1) k`` further candidates (:func:`extra_unit_points`); a box whose
     ``k`` Monte Carlo points are all admissible keeps exactly those. A box with fewer
-    than ``k`` admissible candidates gets them and inadmissible padding."""
+    than ``k`` admissible candidates gets them and inadmissible padding. With
+    :class:`~vibrojax.boxes.Adaptive` points the grid follows the Jacobian of ``f`` at the
+    box centre, and the unused slots are marked not admissible."""
     n = grid.ndim
     admissible = getattr(f, "admissible", None)
     over = int(getattr(f, "oversample", OVERSAMPLE))
+    if isinstance(points, Adaptive):
+        centre = _place(grid, keys, shifts, cells, width, jnp.zeros((keys.shape[0], 1, n)))
+        u, used = points.grid_points(_jacobians(f, centre[:, 0]), width)
+        x = _place(grid, keys, shifts, cells, width, u)
+        if admissible is not None:
+            used = used & admissible(x.reshape(-1, n)).reshape(used.shape)
+        return x, used
     x = box_test_points(grid, points, keys, shifts, cells, width, depth)
     if admissible is None:
         return x, None
@@ -410,6 +733,20 @@ def _ident(v: object) -> object:
         return ("id", id(v))
 
 
+def _map_key(f: Map) -> tuple:
+    """Cache key of a map: ``f`` itself if hashable (equal maps share a kernel), else its
+    identity, and the attributes that change the kernel (they may be set later)."""
+    try:
+        hash(f)
+        fkey: object = f
+    except TypeError:
+        fkey = ("id", id(f))
+    attrs = tuple(
+        _ident(getattr(f, a, None)) for a in ("batched", "admissible", "observables", "oversample")
+    )
+    return (fkey, attrs)
+
+
 def _compiled(f: Map, grid: BoxGrid, points: PointStrategy, mesh: Mesh) -> Callable:
     """``jit(_image_keys)`` for ``(f, grid, points)``, from a small LRU cache.
 
@@ -419,16 +756,7 @@ def _compiled(f: Map, grid: BoxGrid, points: PointStrategy, mesh: Mesh) -> Calla
     hashable (equal maps share a kernel), else its identity is; the cache holds on to
     ``f``, so that identity is not reused meanwhile.
     """
-    try:
-        hash(f)
-        fkey: object = f
-    except TypeError:
-        fkey = ("id", id(f))
-    # the attributes that change the kernel are part of the key (they may be set later)
-    attrs = tuple(
-        _ident(getattr(f, a, None)) for a in ("batched", "admissible", "observables", "oversample")
-    )
-    key = (fkey, attrs, grid, points, tuple(mesh.devices.flat))
+    key = (_map_key(f), grid, points, tuple(mesh.devices.flat))
     if key not in _KERNELS:
         kernel = partial(_image_keys, f, grid, points)
         if mesh.size > 1:
@@ -457,6 +785,12 @@ def _mark(hit: jax.Array, table: jax.Array, tk: jax.Array) -> jax.Array:
 
 
 @jax.jit
+def _mark_dense(mark: jax.Array, tk: jax.Array) -> jax.Array:
+    k = tk.ravel()
+    return mark.at[jnp.where(k >= 0, k, mark.size - 1)].set(True)
+
+
+@jax.jit
 def _sort(tk: jax.Array) -> jax.Array:
     return jnp.sort(tk.ravel())
 
@@ -470,7 +804,7 @@ def _fingerprint(boxes: BoxSet) -> str:
 def _resume(
     checkpoint: str | os.PathLike,
     grid: BoxGrid,
-    points: PointStrategy,
+    points: PointStrategy | Outer,
     start: BoxSet,
     depth: int,
 ) -> BoxSet | None:
@@ -504,7 +838,7 @@ def relative_attractor(
     f: Map,
     grid: BoxGrid,
     depth: int,
-    points: int | PointStrategy,
+    points: int | PointStrategy | Outer,
     *,
     start: BoxSet | None = None,
     progress: bool = True,
@@ -518,10 +852,13 @@ def relative_attractor(
     the test points of the subdivided collection.
 
     Args:
-        f: jittable map ``(n,) -> (n,)``.
+        f: jittable map ``(n,) -> (n,)`` (or batched, see the module docstring).
         grid: the domain ``Q``.
         depth: final depth (``2**depth`` boxes would tile ``Q``).
-        points: test points per box: an int ``k`` (Monte Carlo) or a strategy.
+        points: how a box's image is found (:func:`box_map`): test points (an int ``k``
+            for Monte Carlo, a strategy, :class:`~vibrojax.boxes.Adaptive`), or an
+            enclosure (:class:`~vibrojax.boxes.Outer`: the covering then cannot lose the
+            set where the enclosure is rigorous).
         start: initial collection on ``grid`` at a depth ``<= depth``.
         progress: show a tqdm bar over the depth steps.
         checkpoint: file stem; after every depth step the collection is saved there, and
@@ -534,7 +871,7 @@ def relative_attractor(
     Returns:
         The covering as a :class:`BoxSet` at ``depth`` (possibly empty).
     """
-    boxmap = BoxMap(f, grid, points, chunk=chunk)
+    boxmap = box_map(f, grid, points, chunk=chunk)
     boxes = BoxSet.full(grid, 0) if start is None else start
     if not isinstance(boxes, BoxSet) or boxes.grid != grid:
         raise ValueError("start must be a BoxSet on the given grid")
@@ -561,7 +898,7 @@ def unstable_set(
     grid: BoxGrid,
     depth: int,
     seed_boxes: BoxSet | np.ndarray,
-    points: int | PointStrategy,
+    points: int | PointStrategy | Outer,
     *,
     progress: bool = True,
     chunk: int = DEFAULT_CHUNK,
@@ -579,7 +916,7 @@ def unstable_set(
         seed_boxes: a BoxSet on ``grid`` at ``depth``, or points ``(M, n)`` (the boxes
             containing them are the seed).
     """
-    boxmap = BoxMap(f, grid, points, chunk=chunk)
+    boxmap = box_map(f, grid, points, chunk=chunk)
     if isinstance(seed_boxes, BoxSet):
         if seed_boxes.grid != grid or seed_boxes.depth != depth:
             raise ValueError("seed_boxes must be on the given grid at the given depth")

@@ -309,7 +309,7 @@ def main(argv: list[str] | None = None) -> dict:
     Ts = vj.transition_matrix(fs, boxes, pts, progress=progress, chunk=args.chunk)
     timings["transient_matrix"] = time.perf_counter() - t0
     save_transfer(out / "transfer_transient", Ts, {**meta, "absorb_landing": True})
-    closed = vj.attractors(Ts)
+    closed = vj.attractors(Ts, 0.0)  # landing is an escape: exactly closed classes
     srows = _classes(Ts, closed, lambda a: vj.invariant_measure(Ts, a))
     kappa = vj.escape_rate(Ts, closed)
     life = vj.mean_lifetime(Ts, closed)

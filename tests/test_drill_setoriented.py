@@ -137,7 +137,7 @@ def test_transient_escape_rate_is_finite(drill):
     model, boxes = drill["model"], drill["boxes"]
     fs = da.box_map(model, absorb_landing=True, observables=False)
     Ts = vj.transition_matrix(fs, boxes, POINTS, progress=False, chunk=CHUNK)
-    closed = vj.attractors(Ts)  # chatter artefacts only: nothing bounces for ever
+    closed = vj.attractors(Ts, 0.0)  # chatter artefacts only: nothing bounces for ever
     T = drill["T"]
     for a in closed:
         assert T.mean("flight_time", _uniform(T, a)) < 1e-5

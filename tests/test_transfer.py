@@ -154,9 +154,12 @@ def test_henon_ulam_measure_approaches_orbit_statistics():
             henon, grid, depth, QuasiMonteCarlo(128), start=boxes, progress=False
         )
         T = transition_matrix(henon, boxes, QuasiMonteCarlo(256), progress=False)
-        # a covering made with test points leaks a little: no exactly closed class
-        assert attractors(T) == [] and 0 < T.escape.mean() < 0.05
-        assert len(attractors(T, max_escape=0.01)) == 1
+        # a covering made with test points leaks a little: no exactly closed class, but
+        # the default rule (minimal recurrent class, leakage <= 10 %) finds the attractor
+        assert attractors(T, 0.0) == [] and 0 < T.escape.mean() < 0.05
+        (att,) = attractors(T)
+        np.testing.assert_array_equal(att, attractors(T, max_escape=0.01)[0])
+        assert boxes.select(att).contains(orbit).mean() > 0.99
         mu = invariant_measure(T)
         keys = np.concatenate([coarse_keys(orbit), coarse_keys(boxes.centers())])
         _, where = np.unique(keys, return_inverse=True)

@@ -35,18 +35,22 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import breadth_first_order, connected_components
 from tqdm.auto import tqdm
 
-from vibrojax.boxes import BoxSet, PointStrategy, device_key_dtype
+from vibrojax.boxes import BoxSet, Outer, PointStrategy, device_key_dtype, touching_groups
 from vibrojax.setoriented import (
     DEFAULT_CHUNK,
     INADMISSIBLE,
     BoxMap,
     Map,
+    OuterBoxMap,
+    box_map,
+    index_table,
     lookup,
     lookup_table,
     map_test_points,
+    rect_cells,
 )
 
 __all__ = [
@@ -179,7 +183,7 @@ def _runs(table: jax.Array, tk: jax.Array) -> tuple[jax.Array, jax.Array]:
 def transition_matrix(
     f: Map,
     boxes: BoxSet,
-    points: int | PointStrategy,
+    points: int | PointStrategy | Outer,
     *,
     chunk: int = DEFAULT_CHUNK,
     progress: bool = True,
@@ -196,8 +200,18 @@ def transition_matrix(
     nominal count and escapes entirely (its image is unknown). With ``f.observables``,
     the result's ``observables`` hold their box means (``observed``: from how many
     test points).
+
+    With an :class:`~vibrojax.boxes.Outer` box map the result is the *box graph*:
+    ``C_ij = 1`` when the image rectangle of box ``i`` meets box ``j``, and ``n_points``
+    the number of cells the rectangle meets (one more when it reaches outside the
+    domain), so ``escape_i > 0`` exactly when the enclosure of the image of box ``i``
+    reaches beyond the collection. Its ``matrix`` spreads a box's mass uniformly over
+    its targets: use it for the graph (attractors, Morse graphs, which boxes can reach
+    which), not for invariant measures, which need sampled test points.
     """
-    boxmap = BoxMap(f, boxes.grid, points, chunk=chunk)
+    boxmap = box_map(f, boxes.grid, points, chunk=chunk)
+    if isinstance(boxmap, OuterBoxMap):
+        return _box_graph(boxmap, boxes, progress)
     n = len(boxes)
     table = lookup_table(boxes) if n else None
     rows, cols, vals = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
@@ -226,6 +240,31 @@ def transition_matrix(
         means = stats[:, :-1] / np.where(observed > 0, observed, np.nan)[:, None]
     obs = dict(zip(boxmap.observables, means.T, strict=True))
     return TransferOperator(boxes, counts, n_points, boxmap.points, obs, observed)
+
+
+def _box_graph(boxmap: OuterBoxMap, boxes: BoxSet, progress: bool) -> TransferOperator:
+    """The 0/1 box graph of an outer box map on ``boxes`` (see :func:`transition_matrix`),
+    assembled row by row straight into CSR form."""
+    n = len(boxes)
+    first, ext, outside = boxmap.rects(boxes)
+    table = index_table(boxes)
+    count = np.prod(ext, axis=1)
+    indices, kept = [np.zeros(0, np.int64)], np.zeros(n, np.int64)
+    with tqdm(total=n, desc="box graph", unit="box", disable=not progress) as bar:
+        for r0, r1, k in rect_cells(boxmap.grid, boxes.depth, first, ext):
+            pos = table[k] if table is not None else boxes.index_of(k)
+            keep = pos >= 0
+            c = count[r0:r1]
+            starts = np.minimum(np.cumsum(c) - c, max(keep.size - 1, 0))
+            run = np.add.reduceat(keep, starts) if keep.size else 0
+            kept[r0:r1] = np.where(c > 0, run, 0)
+            indices.append(pos[keep])
+            bar.update(r1 - r0)
+    indptr = np.concatenate([[0], np.cumsum(kept)])
+    cols = np.concatenate(indices).astype(indptr.dtype, copy=False)
+    counts = sp.csr_matrix((np.ones(cols.size, np.int64), cols, indptr), shape=(n, n))
+    n_points = np.maximum(count + outside, 1)
+    return TransferOperator(boxes, counts, n_points, boxmap.points)
 
 
 # ----------------------------------------------------------------------------- spectra
@@ -283,39 +322,150 @@ def _members(label: np.ndarray, which: np.ndarray) -> list[np.ndarray]:
     return sorted(classes, key=lambda a: int(a[0]))
 
 
-def attractors(T: TransferOperator, max_escape: float = 0.0) -> list[np.ndarray]:
-    """Closed classes of the box graph: the box approximations of the attractors.
+#: Default ``max_escape`` of :func:`attractors`: the mass a class may lose per step and
+#: still count as an attractor (sampling leakage of coverings is 0.5-3 % per step on the
+#: Henon and Leslie maps; a transient set of the drill loses its mass to the attractor it
+#: reaches, which the minimality condition rejects whatever its loss).
+MAX_ESCAPE = 0.1
+#: A candidate that passes more than this fraction of the mass it loses on to other
+#: candidates is a transient set feeding them, not an attractor (see :func:`attractors`).
+FEED_LIMIT = 0.5
 
-    A closed class is a strongly connected class of the graph (edge ``i -> j`` iff
-    ``C_ij > 0``, scipy.sparse.csgraph) with no edge to another class and no escaped
-    mass; a class that loses mass is transient (a chaotic saddle, say).
 
-    When the collection is a covering computed with test points, a true attractor's
-    class may leak a little, through images landing in boxes that the covering missed
-    or in dead-end boxes at its fringe. ``max_escape > 0`` also accepts a class that
-    loses at most that fraction of its mass per step, ``1 - lambda`` with ``lambda`` the
-    Perron root of the sub-stochastic matrix ``Q = C / k`` restricted to the class.
-    Returns sorted index arrays into ``T.boxes``, ordered by their first box.
+def attractors(
+    T: TransferOperator, max_escape: float = MAX_ESCAPE, *, merge_touching: bool = False
+) -> list[np.ndarray]:
+    """The box approximations of the attractors: the minimal recurrent classes of the box
+    graph that keep their mass up to ``max_escape`` per step.
+
+    The rule, on the graph with an edge ``i -> j`` iff ``C_ij > 0``:
+
+    1. *recurrent classes*: the strongly connected classes with an edge inside (more
+       than one box, or one box mapping into itself), scipy.sparse.csgraph;
+    2. *candidates*: recurrent classes that lose at most ``max_escape`` of their mass per
+       step, ``1 - lambda <= max_escape`` with ``lambda`` the Perron root of the
+       sub-stochastic matrix ``Q = C / k`` restricted to the class. Mass lost to the
+       outside of the collection, to dead-end boxes at its fringe or to recurrent classes
+       that leak more (sampling debris) is leakage, nothing more;
+    3. *attractors*: candidates from which no other candidate can be reached (minimal
+       in the order of the condensation of the graph, the attracting nodes of the Morse
+       graph restricted to candidates), and candidates that reach others but pass at most
+       ``FEED_LIMIT`` (half) of the mass they lose on to them. A transient set feeds the
+       attractors it reaches with all it loses, however slowly it leaks; an attractor's
+       leak is sampling error and goes mostly out of the covering (a covering of the
+       drill's domain has single-box classes at chatter corners that catch a little of
+       the attractor's leak);
+    4. with ``merge_touching``, attractors whose boxes touch (closures intersect, see
+       :func:`vibrojax.boxes.touching_groups`) are one attractor: a set on a box
+       boundary splits into classes on either side when the test points of each side
+       stay on their side. Off by default: distinct invariant sets can touch too (every
+       box of the identity map is one); :func:`vibrojax.classify_attractors` merges after
+       probing each class with orbits.
+
+    ``max_escape = 0`` gives the closed classes exactly (no edge to another class, no
+    escaped mass). Returns sorted index arrays into ``T.boxes``, ordered by their first
+    box.
     """
     if not 0.0 <= max_escape < 1.0:
         raise ValueError(f"max_escape must be in [0, 1), got {max_escape}")
     if len(T) == 0:
         return []
-    n_cls, label, exits = _classes(T)
-    leaks = np.zeros(n_cls, dtype=bool)
-    leaks[label[T.kept < T.n_points]] = True
-    closed = ~exits & ~leaks
-    if max_escape > 0.0:
-        Q = T.substochastic
-        # lambda <= the largest row sum within the class: most classes fail that bound
-        c = Q.tocoo()
-        same = label[c.row] == label[c.col]
-        inner = np.bincount(c.row[same], weights=c.data[same], minlength=len(T))
-        bound = np.zeros(n_cls)
-        np.maximum.at(bound, label, inner)
-        for a in _members(label, ~closed & (bound >= 1.0 - max_escape)):
-            closed[label[a[0]]] = 1.0 - _perron(Q[a][:, a])[0] <= max_escape
-    return _members(label, closed)
+    n_cls, label, _ = _classes(T)
+    Q = T.substochastic
+    c = Q.tocoo()
+    same = label[c.row] == label[c.col]
+    recurrent = np.zeros(n_cls, dtype=bool)
+    recurrent[label[c.row[same]]] = True
+    # lambda <= the largest row sum within the class: most classes fail that bound
+    inner = np.bincount(c.row[same], weights=c.data[same], minlength=len(T))
+    bound = np.zeros(n_cls)
+    np.maximum.at(bound, label, inner)
+    full = np.zeros(n_cls, dtype=bool)  # classes losing nothing: lambda = 1, no Perron solve
+    out_mass = np.bincount(label, weights=1.0 - inner, minlength=n_cls)
+    full[(out_mass <= 1e-12 * np.bincount(label, minlength=n_cls))] = True
+    candidate = recurrent & full
+    qsd: dict[int, tuple] = {}  # Perron root and vector of the leaking candidates
+    for a in _members(label, recurrent & ~full & (bound >= 1.0 - max_escape)):
+        lam, v = _perron(Q[a][:, a])
+        if 1.0 - lam <= max_escape:
+            candidate[label[a[0]]] = True
+            qsd[int(label[a[0]])] = (lam, v)
+    if not candidate.any():
+        return []
+    keep = candidate & ~_reaches(T, label, n_cls, candidate)
+    upstream = [c for c in np.flatnonzero(candidate & ~keep) if c in qsd]
+    for c, fed in zip(upstream, _fed_fractions(T, label, candidate, upstream, qsd), strict=True):
+        keep[c] = fed <= FEED_LIMIT
+    found = _members(label, keep)
+    if merge_touching and len(found) > 1:
+        found = sorted(
+            (np.unique(np.concatenate([found[a] for a in g])) for g in
+             touching_groups(T.boxes, found)),
+            key=lambda a: int(a[0]),
+        )
+    return found
+
+
+def _fed_fractions(T: TransferOperator, label: np.ndarray, candidate: np.ndarray,
+                   classes: Sequence[int], qsd: dict[int, tuple]) -> list[float]:
+    """For each class of ``classes`` (leaking candidates that reach other candidates): the
+    fraction of the mass it loses per step (``1 - lambda`` under its quasi-stationary
+    measure, escape from the collection included) that ends in another candidate. Boxes
+    in no candidate that the lost mass can reach get their probability ``h`` of ever
+    entering a candidate from ``(I - Q_tt) h = Q_tc 1`` (mass lost from a class never
+    returns to it: it would be part of the class)."""
+    if not classes:
+        return []
+    Q = T.substochastic
+    in_cand = candidate[label]
+    members = {int(c): np.flatnonzero(label == c) for c in classes}
+    outflow = {}
+    for c, a in members.items():
+        o = Q[a].T @ qsd[c][1]  # the mass leaving the class in one step, per target box
+        o[a] = 0.0
+        outflow[c] = o
+    # the transient boxes the lost mass can reach
+    start = np.flatnonzero(np.any([o > 0 for o in outflow.values()], axis=0) & ~in_cand)
+    h = np.zeros(len(T))
+    h[in_cand] = 1.0
+    if start.size:
+        t_mask = ~in_cand
+        sub = Q[t_mask][:, t_mask]
+        t_idx = np.flatnonzero(t_mask)
+        pos = np.searchsorted(t_idx, start)
+        reach = np.zeros(t_idx.size, dtype=bool)
+        for p in pos:  # reachable set within the transient boxes
+            if not reach[p]:
+                reach[breadth_first_order(sub, int(p), directed=True,
+                                          return_predecessors=False)] = True
+        t = t_idx[reach]
+        A = sp.identity(t.size, format="csc") - Q[t][:, t].tocsc()
+        r = np.asarray(Q[t][:, np.flatnonzero(in_cand)].sum(axis=1)).ravel()
+        h[t] = spla.spsolve(A, r) if t.size > 1 else r / A.toarray().ravel()
+    return [float(outflow[int(c)] @ h / (1.0 - qsd[int(c)][0])) for c in classes]
+
+
+def _reaches(T: TransferOperator, label: np.ndarray, n_cls: int, marked: np.ndarray
+             ) -> np.ndarray:
+    """Per class, whether a path of the box graph leads from it to another marked class.
+
+    On the condensation (acyclic), the classes with such a path are those reached, going
+    backwards along edges, from the classes with an edge into a marked one: one
+    breadth-first search from a super-source (scipy.sparse.csgraph)."""
+    c = T.counts.tocoo()
+    cross = label[c.row] != label[c.col]
+    src, dst = label[c.row[cross]], label[c.col[cross]]
+    start = np.unique(src[marked[dst]])
+    if start.size == 0:
+        return np.zeros(n_cls, dtype=bool)
+    # reversed condensation plus a node n_cls with an edge to every start class
+    rows = np.concatenate([dst, np.full(start.size, n_cls)])
+    cols = np.concatenate([src, start])
+    rev = sp.csr_matrix((np.ones(rows.size, bool), (rows, cols)), shape=(n_cls + 1,) * 2)
+    seen = breadth_first_order(rev, n_cls, directed=True, return_predecessors=False)
+    below = np.zeros(n_cls + 1, dtype=bool)
+    below[seen] = True
+    return below[:n_cls]
 
 
 def _absorption(M: sp.csr_matrix, classes: Sequence[np.ndarray]) -> np.ndarray:
@@ -447,7 +597,7 @@ def _transient_spectrum(
 ) -> tuple[float, np.ndarray]:
     """Perron root and (full-length) left Perron vector of ``Q`` on the transient boxes."""
     n = len(T)
-    atts = attractors(T) if atts is None else atts
+    atts = attractors(T, 0.0) if atts is None else atts
     transient = np.ones(n, dtype=bool)
     for a in atts:
         transient[_as_index(a, n)] = False
@@ -464,7 +614,9 @@ def escape_rate(T: TransferOperator, atts: Sequence[np.ndarray] | None = None) -
     """Escape rate ``kappa = -log lambda`` from the transient boxes.
 
     ``lambda`` is the leading eigenvalue of the sub-stochastic matrix ``Q = C / k``
-    restricted to the boxes in no attractor (``atts``, default :func:`attractors`):
+    restricted to the boxes in no attractor (``atts``, default the exactly closed
+    classes, ``attractors(T, 0.0)``: in an open system escape is the physics, not
+    leakage):
     the surviving mass decays like ``lambda^t`` (a transient chaotic saddle, say).
     """
     lam, _ = _transient_spectrum(T, atts)

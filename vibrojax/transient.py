@@ -780,7 +780,7 @@ def chain_lifetimes(model: FreeMassDrill, depths: Sequence[int], *, points: int 
         if len(boxes) == 0:
             raise ValueError(f"chain_lifetimes: the covering at depth {depth} is empty")
         Ts = transition_matrix(fs, boxes, pts, progress=progress, chunk=chunk)
-        closed = attractors(Ts)
+        closed = attractors(Ts, 0.0)  # an open system: exactly closed classes
         kappa = escape_rate(Ts, closed)
         life = mean_lifetime(Ts, closed)
         nu = conditionally_invariant_measure(Ts, closed)

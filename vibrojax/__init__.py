@@ -1,13 +1,23 @@
 """vibrojax: set-oriented global analysis of vibro-impact drilling devices in JAX.
 
-Pipeline: model -> impact map -> boxes -> transfer operator -> attractors, basins,
-drilling measures. See README.md and docs/contact_rules.md.
+Pipeline: model -> impact map -> boxes -> box map (sampled, adaptive or outer) ->
+transfer operator or box graph -> attractors, Morse graph, basins, drilling measures.
+See README.md and docs/contact_rules.md.
 """
 
 __version__ = "0.1.0"
 
-from . import classify, measures, sweep, transient
-from .boxes import BoxGrid, BoxSet
+from . import classify, interval, maps, measures, morse, sweep, transient
+from .boxes import (
+    Adaptive,
+    BoxFaces,
+    BoxGrid,
+    BoxSet,
+    MonteCarlo,
+    Outer,
+    QuasiMonteCarlo,
+    UniformGrid,
+)
 from .classify import (
     classify_attractors,
     find_period,
@@ -27,7 +37,8 @@ from .models import (
     pinch_outcome,
     simultaneous_pinch,
 )
-from .setoriented import relative_attractor, unstable_set
+from .morse import MorseGraph, morse_graph
+from .setoriented import box_map, relative_attractor, unstable_set
 from .simulate import Orbit, phase_of_time, reconstruct, simulate
 from .transfer import (
     TransferOperator,
@@ -45,19 +56,27 @@ from .transient import ensemble_lifetimes, lifetime_statistics
 
 __all__ = [
     "PINCH_RULES",
+    "Adaptive",
+    "BoxFaces",
     "BoxGrid",
     "BoxSet",
     "FreeMassDrill",
     "ImpactInfo",
+    "MonteCarlo",
+    "MorseGraph",
     "Orbit",
+    "Outer",
+    "QuasiMonteCarlo",
     "RemovalModel",
     "Status",
     "TimeAverages",
     "TransferOperator",
+    "UniformGrid",
     "__version__",
     "attractors",
     "basin_fractions",
     "basins",
+    "box_map",
     "classify",
     "classify_attractors",
     "conditionally_invariant_measure",
@@ -67,13 +86,17 @@ __all__ = [
     "escape_rate",
     "find_period",
     "impact_map",
+    "interval",
     "invariant_measure",
     "lifetime_statistics",
     "lyapunov_exponent",
     "lyapunov_spectrum",
+    "maps",
     "mean_lifetime",
     "measures",
     "merge_touching",
+    "morse",
+    "morse_graph",
     "periodic_orbit",
     "phase_of_time",
     "pinch_outcome",

@@ -26,6 +26,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import numpy as np
 
+from . import maps
 from .models.free_mass import (
     DEFAULT_RETRY,
     FreeMassDrill,
@@ -193,10 +194,24 @@ def main(argv=None):
     ap.add_argument("--sweep-only", action="store_true",
                     help="only the parameter-sweep throughput (1000 designs)")
     ap.add_argument("--skip-sweep", action="store_true")
+    ap.add_argument("--engine", action="store_true",
+                    help="only the set-oriented engine on Henon and Leslie beside CMGDB")
+    ap.add_argument("--depths", default="14,20,24", help="depths of --engine [14,20,24]")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, " \
               f"jax {jax.__version__} on {jax.devices()[0].platform}"
+    if args.engine:
+        print(f"set-oriented engine beside CMGDB, machine: {machine}")
+        print(ENGINE_HEADER)
+        rows = bench_engine(tuple(int(d) for d in args.depths.split(",")))
+        with open(f"{args.out}/engine.json", "w") as fh:
+            json.dump({"machine": machine, "engine": rows}, fh, indent=1)
+        with open(f"{args.out}/engine.md", "w") as fh:
+            fh.write(f"machine: {machine}\n\n{ENGINE_HEADER}\n"
+                     + "\n".join(_fmt_engine(r) for r in rows) + "\n")
+        print(f"written: {args.out}/engine.md, {args.out}/engine.json")
+        return
     if not args.skip_sweep:
         print(f"parameter sweep (mass ratio 5..1000), machine: {machine}")
         print(SWEEP_HEADER)
@@ -231,6 +246,87 @@ def main(argv=None):
         fh.write(f"machine: {machine}\n\n{HEADER}\n" + "\n".join(_fmt_row(r) for r in rows) + "\n")
         fh.write("\nprofile (float64, budget 10): " + json.dumps(prof) + "\n")
     print(f"\nwritten: {args.out}/impact_map.md, {args.out}/impact_map.json")
+
+
+ENGINE_HEADER = ("| map | depth | CMGDB padded corners, s | CMGDB attracting sets | mode | boxes | "
+                 "first call, s | warm, s | CMGDB / warm | orbit points outside (of 1e5) | "
+                 "attractors (default) |\n|---|---|---|---|---|---|---|---|---|---|---|")
+
+
+def _cmgdb_time(name: str, depth: int) -> tuple[float, int, int] | None:
+    """CMGDB's Morse graph of the map at ``depth`` (subdiv_min = subdiv_max = depth) with its
+    padded corner box map, vectorised (``BoxMapBatch``): seconds, Morse sets, attracting
+    (minimal) sets. None when cmgdb is not installed."""
+    try:
+        import CMGDB
+    except ImportError:
+        return None
+    lo, hi = (maps.HENON_DOMAIN if name == "henon" else maps.LESLIE_DOMAIN)
+
+    def f(X):
+        X = np.asarray(X)
+        if name == "henon":
+            return np.stack([1 - 1.4 * X[:, 0] ** 2 + X[:, 1], 0.3 * X[:, 0]], 1)
+        s = (19.6 * X[:, 0] + 23.68 * X[:, 1]) * np.exp(-0.1 * (X[:, 0] + X[:, 1]))
+        return np.stack([s, 0.7 * X[:, 0]], 1)
+
+    def F(rect):
+        return CMGDB.BoxMapBatch(f, np.asarray([rect]), padding=True)[0].tolist()
+
+    model = CMGDB.Model(depth, depth, list(lo), list(hi), F)
+    model.set_batch_map(lambda R: CMGDB.BoxMapBatch(f, R, padding=True))
+    t = time.perf_counter()
+    mg, _ = CMGDB.ComputeMorseGraph(model)
+    t = time.perf_counter() - t
+    nv = mg.num_vertices()
+    return t, nv, sum(1 for v in range(nv) if not list(mg.adjacencies(v)))
+
+
+def bench_engine(depths=(14, 20, 24), names=("henon", "leslie"), modes=None) -> list[dict]:
+    """Covering (``relative_attractor``) plus transition matrix / box graph of the Hénon
+    and Leslie maps in each box-map mode, beside CMGDB's Morse graph (padded corners) at
+    the same depth when ``cmgdb`` is installed: first call (with compilation) and warm
+    call, orbit points outside the covering, attractors found by default."""
+    from .boxes import Adaptive, Outer
+    from .setoriented import relative_attractor
+    from .transfer import attractors, transition_matrix
+
+    modes = modes or {"sampled (64 Monte Carlo)": 64, "adaptive (<= 64)": Adaptive(64),
+                      "outer, padded corners": Outer(), "outer, interval": Outer("interval")}
+    rows = []
+    for name in names:
+        f = maps.henon if name == "henon" else maps.leslie
+        grid = maps.henon_grid() if name == "henon" else maps.leslie_grid()
+        orbit = maps.orbit_points(name)
+        for depth in depths:
+            cm = _cmgdb_time(name, depth)
+            for label, mode in modes.items():
+                times = []
+                for _ in range(2):
+                    t = time.perf_counter()
+                    boxes = relative_attractor(f, grid, depth, mode, progress=False)
+                    T = transition_matrix(f, boxes, mode, progress=False)
+                    times.append(time.perf_counter() - t)
+                rows.append({
+                    "map": name, "depth": depth, "mode": label, "boxes": len(boxes),
+                    "cmgdb_s": None if cm is None else cm[0],
+                    "cmgdb_sets": None if cm is None else cm[1],
+                    "cmgdb_attracting": None if cm is None else cm[2],
+                    "first_s": times[0], "warm_s": times[1],
+                    "outside": int((~boxes.contains(orbit)).sum()),
+                    "attractors": len(attractors(T)),
+                })
+                print(_fmt_engine(rows[-1]), flush=True)
+    return rows
+
+
+def _fmt_engine(r: dict) -> str:
+    cm = "n/a" if r["cmgdb_s"] is None else f"{r['cmgdb_s']:.3f}"
+    ratio = "n/a" if r["cmgdb_s"] is None else f"{r['cmgdb_s'] / r['warm_s']:.1f}"
+    att = "n/a" if r["cmgdb_attracting"] is None else str(r["cmgdb_attracting"])
+    return (f"| {r['map']} | {r['depth']} | {cm} | {att} | {r['mode']} | {r['boxes']} | "
+            f"{r['first_s']:.2f} | {r['warm_s']:.3f} | {ratio} | {r['outside']} | "
+            f"{r['attractors']} |")
 
 
 def _pipeline():

@@ -67,6 +67,8 @@ __all__ = [
     "transition_matrix",
 ]
 
+#: An outer box graph may enumerate at most this many cells (memory: 8 bytes each).
+MAX_GRAPH_CELLS = 2**28
 #: invariant_measure warns when its quasi-stationary measure loses more than this per step.
 QUASI_WARN = 0.01
 #: Eigenproblems up to this size are solved densely (ARPACK needs N >= 3 anyway).
@@ -249,6 +251,12 @@ def _box_graph(boxmap: OuterBoxMap, boxes: BoxSet, progress: bool) -> TransferOp
     first, ext, outside = boxmap.rects(boxes)
     table = index_table(boxes)
     count = np.prod(ext, axis=1)
+    if count.sum() > MAX_GRAPH_CELLS:
+        raise ValueError(
+            f"the image rectangles of {n} boxes meet {int(count.sum())} cells (mean "
+            f"{count.mean():.0f} per box): the enclosures are too coarse for a box graph "
+            f"(a discontinuous map, or boxes too large); use test points instead"
+        )
     indices, kept = [np.zeros(0, np.int64)], np.zeros(n, np.int64)
     with tqdm(total=n, desc="box graph", unit="box", disable=not progress) as bar:
         for r0, r1, k in rect_cells(boxmap.grid, boxes.depth, first, ext):

@@ -245,6 +245,18 @@ def test_default_attractors_henon_and_leslie(henon_orbit, leslie_orbit):
             assert min(share) > 0.01, (name, depth, share)
 
 
+@pytest.mark.slow
+def test_default_attractors_henon_and_leslie_to_depth_24(henon_orbit, leslie_orbit):
+    for f, grid, orbit, count in ((maps.henon, maps.henon_grid(), henon_orbit, 1),
+                                  (maps.leslie, maps.leslie_grid(), leslie_orbit, 2)):
+        boxes = None
+        for depth in (20, 22, 24):
+            boxes = vj.relative_attractor(f, grid, depth, 64, start=boxes, progress=False)
+            atts = vj.attractors(vj.transition_matrix(f, boxes, 64, progress=False))
+            assert len(atts) == count, depth
+            assert sum(boxes.select(a).contains(orbit).mean() for a in atts) > 0.99
+
+
 def _operator(counts: np.ndarray, n_points: np.ndarray) -> TransferOperator:
     grid = BoxGrid([0.0], [1.0])
     n = counts.shape[0]
@@ -316,3 +328,50 @@ def test_morse_sets_equal_cmgdb_at_depth_20(name, bound):
         # CMGDB orders one pair differently (its minimal set is the saddle box on Henon,
         # one of the two attractors on Leslie): here both of those are minimal
         assert len(M.attracting) == attracting + 1
+
+
+def test_outer_map_wraps_periodic_dimensions():
+    # theta' = theta + omega, r' = lam r + a cos theta (tests/test_setoriented.py): an
+    # attracting invariant circle r = A cos theta + B sin theta; |d2 r'/d theta^2| <= a
+    lam, a = 0.5, 0.5
+    omega = np.pi * (np.sqrt(5.0) - 1.0)
+    M = np.array([[np.cos(omega) - lam, np.sin(omega)], [-np.sin(omega), np.cos(omega) - lam]])
+    A, B = np.linalg.solve(M, [a, 0.0])
+
+    def f(z):
+        import jax.numpy as jnp
+
+        return jnp.stack([z[0] + omega, lam * z[1] + a * jnp.cos(z[0])])
+
+    grid = BoxGrid([0.0, -2.0], [2 * np.pi, 2.0], periodic=[True, False])
+    mode = Outer(curvature=[[0.0, 0.0], [a, 0.0]])
+    boxes = vj.relative_attractor(f, grid, 12, mode, progress=False)
+    theta = np.linspace(0.0, 2 * np.pi, 5001)[:-1]
+    assert boxes.contains(np.stack([theta, A * np.cos(theta) + B * np.sin(theta)], 1)).all()
+    assert np.unique(grid.unravel(boxes.keys, 12)[:, 0]).size == grid.cells(12)[0]
+    # the box graph's edges are the cells of each rectangle, the angle taken cyclically
+    T = vj.transition_matrix(f, boxes, mode, progress=False)
+    first, ext, _ = box_map(f, grid, mode).rects(boxes)
+    J = grid.unravel(boxes.keys, 12)
+    cells = grid.cells(12)
+    for i in range(0, len(boxes), 13):
+        d0 = (J[:, 0] - first[i, 0]) % cells[0]
+        inside = (d0 < ext[i, 0]) & (J[:, 1] >= first[i, 1]) & (J[:, 1] < first[i, 1] + ext[i, 1])
+        np.testing.assert_array_equal(np.sort(T.counts[i].indices), np.flatnonzero(inside))
+    # one attractor, holding the circle (the other boxes of the covering are transient)
+    (att,) = vj.attractors(T)
+    circle = np.stack([theta, A * np.cos(theta) + B * np.sin(theta)], 1)
+    assert boxes.select(att).contains(circle).all()
+
+
+def test_attractor_of_a_slowly_mixing_cycle():
+    # a cycle of 400 boxes keeping 99 % per step: the leading eigenvalues of its Ulam
+    # matrix crowd on a circle (ARPACK on the lazy matrix stalls; Noda's iteration is the
+    # fallback): the Perron root is exactly 0.99, so the class is an attractor
+    n, k = 400, 1000
+    C = sp.csr_matrix((np.full(n, 990), (np.arange(n), (np.arange(n) + 1) % n)), shape=(n, n))
+    T = _operator(C.toarray(), np.full(n, k))
+    (att,) = vj.attractors(T)
+    assert att.tolist() == list(range(n))
+    assert vj.attractors(T, 0.009) == []  # loses 1 % > 0.9 %
+    np.testing.assert_allclose(vj.invariant_measure(T, att), 1.0 / n, rtol=1e-9)

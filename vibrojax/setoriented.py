@@ -76,14 +76,15 @@ __all__ = [
     "BoxMap",
     "OuterBoxMap",
     "box_map",
-    "index_table",
     "is_batched",
     "lookup",
     "lookup_table",
     "map_test_points",
     "observables_of",
     "rect_cells",
+    "rect_runs",
     "relative_attractor",
+    "run_positions",
     "unstable_set",
 ]
 
@@ -297,6 +298,9 @@ class BoxMap:
 #: (and look up box indices in one of ``2**depth`` int32): O(1) per image instead of a
 #: binary search; deeper ones sort and search.
 DENSE_DEPTH = 24
+#: Outer box maps find the boxes of a run of keys from a dense prefix count over the grid
+#: up to this depth (int32, 2**depth entries: 256 MB at 26), by binary search deeper.
+DENSE_COVER_DEPTH = 26
 #: Cells enumerated per host step by :class:`OuterBoxMap` (memory stays bounded).
 CELL_CHUNK = 2**22
 
@@ -378,9 +382,12 @@ class OuterBoxMap:
         """Boolean mask over ``boxes``: which of them meet an image rectangle."""
         if len(boxes) == 0:
             return np.zeros(0, dtype=bool)
-        if boxes.depth <= DENSE_DEPTH:
-            return _covered(boxes, *self.rects(boxes)[:2])
-        return _hit_mask(boxes, (k for _, _, k in self.cells(boxes)))
+        first, ext, _ = self.rects(boxes)
+        _, lo, hi = rect_runs(self.grid, boxes.depth, first, ext)
+        start, end = run_positions(boxes, lo, hi)
+        n = len(boxes)  # boxes [start, end) are hit: a difference array over positions
+        depth = np.bincount(start, minlength=n + 1) - np.bincount(end, minlength=n + 1)
+        return np.cumsum(depth[:n]) > 0
 
     def image_keys(self, boxes: BoxSet) -> np.ndarray:
         """Sorted unique keys of all boxes met by the image rectangles of ``boxes``."""
@@ -495,64 +502,53 @@ def rect_cells(grid: BoxGrid, depth: int, first: np.ndarray, ext: np.ndarray
         r0 = r1
 
 
-def _covered(boxes: BoxSet, first: np.ndarray, ext: np.ndarray) -> np.ndarray:
-    """Which boxes of ``boxes`` meet a rectangle ``[first, first + ext)`` (cell indices):
-    a dense difference array over the grid (``+-1`` at the ``2^n`` corners of each
-    rectangle) summed along every axis and read at the boxes, O(rectangles 2^n + n 2^depth)
-    (int32: no cell is covered by 2^31 rectangles)."""
-    grid, depth = boxes.grid, boxes.depth
+def rect_runs(grid: BoxGrid, depth: int, first: np.ndarray, ext: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cells of the rectangles ``[first, first + ext)`` as runs of consecutive keys:
+    along the last dimension a rectangle's cells have consecutive keys (its index is the
+    lowest bit field), so a rectangle is ``prod(ext[:-1])`` runs. Returns ``(rows, lo,
+    hi)``, per run its rectangle and the key range ``[lo, hi)``, rectangle after
+    rectangle and in row-major order within one (a run that wraps around a periodic last
+    dimension is split in two, at its end and at its start)."""
     n = grid.ndim
-    cells = grid.cells(depth)
-    live = np.all(ext > 0, axis=1)
-    lo, hi = first[live], first[live] + ext[live]
-    for i in range(n):  # split rectangles that wrap around a periodic dimension
-        if not grid.periodic[i]:
-            continue
-        wrap = hi[:, i] > cells[i]
-        a, b = lo[wrap].copy(), hi[wrap].copy()
-        b[:, i] -= cells[i]
-        a[:, i] = 0
-        hi[wrap, i] = cells[i]
-        lo, hi = np.concatenate([lo, a]), np.concatenate([hi, b])
-    size = cells + 1
-    strides = np.concatenate([np.cumprod(size[::-1])[::-1][1:], [1]])
-    idx, sign = [], []
-    for corner in range(1 << n):
-        pick = [(corner >> i) & 1 for i in range(n)]
-        idx.append(sum(np.where(pick[i], hi[:, i], lo[:, i]) * strides[i] for i in range(n)))
-        sign.append(np.full(lo.shape[0], -1.0 if sum(pick) % 2 else 1.0))
-    diff = np.bincount(np.concatenate(idx), np.concatenate(sign), minlength=int(np.prod(size)))
-    cover = diff.astype(np.int32).reshape(tuple(size))
-    for i in range(n - 1):  # slab by slab: numpy's cumsum along a leading axis is slow
-        view = np.moveaxis(cover, i, 0)
-        for r in range(1, view.shape[0]):
-            np.add(view[r], view[r - 1], out=view[r])
-    np.cumsum(cover, axis=n - 1, out=cover)
-    return cover[tuple(grid.unravel(boxes.keys, depth).T)] > 0
+    shifts, cells = grid.shifts(depth), grid.cells(depth)
+    count = np.prod(ext[:, :-1], axis=1) * (ext[:, -1] > 0)
+    rows = np.repeat(np.arange(len(ext)), count)
+    t = np.arange(rows.size) - np.repeat(np.cumsum(count) - count, count)
+    base = np.zeros(rows.size, np.int64)
+    for i in reversed(range(n - 1)):
+        if i == 0:  # the outermost index needs no division
+            j = np.repeat(first[:, 0], count) + t
+        else:
+            e = np.repeat(ext[:, i], count)
+            j = np.repeat(first[:, i], count) + t % e
+            t //= e
+        if grid.periodic[i]:
+            j %= cells[i]
+        base |= j << shifts[i]
+    a, e, c = np.repeat(first[:, -1], count), np.repeat(ext[:, -1], count), cells[-1]
+    lo, hi = base | a, base + np.minimum(a + e, c)
+    if grid.periodic[-1]:
+        wrap = np.flatnonzero(a + e > c)
+        if wrap.size:  # the wrapped part [0, a + e - c) of those runs, after each
+            order = np.argsort(np.concatenate([np.arange(rows.size), wrap]), kind="stable")
+            rows = np.concatenate([rows, rows[wrap]])[order]
+            lo = np.concatenate([lo, base[wrap]])[order]
+            hi = np.concatenate([hi, base[wrap] + (a + e - c)[wrap]])[order]
+    return rows, lo, hi
 
 
-def _hit_mask(boxes: BoxSet, key_parts: Iterator[np.ndarray]) -> np.ndarray:
-    """Which boxes of ``boxes`` occur among the keys of ``key_parts`` (``-1`` ignored)."""
-    if boxes.depth <= DENSE_DEPTH:
-        mark = np.zeros((1 << boxes.depth) + 1, dtype=bool)
-        for k in key_parts:
-            mark[np.where(k >= 0, k, mark.size - 1)] = True
-        return mark[boxes.keys]
-    hit = np.zeros(len(boxes), dtype=bool)
-    for k in key_parts:
-        pos = boxes.index_of(unique_keys(k))
-        hit[pos[pos >= 0]] = True
-    return hit
-
-
-def index_table(boxes: BoxSet) -> np.ndarray | None:
-    """Dense int32 table ``key -> position in boxes`` (``-1``: not a box of the collection)
-    for depths up to ``DENSE_DEPTH``; None deeper (use ``boxes.index_of``)."""
-    if boxes.depth > DENSE_DEPTH:
-        return None
-    table = np.full(1 << boxes.depth, -1, dtype=np.int32)
-    table[boxes.keys] = np.arange(len(boxes), dtype=np.int32)
-    return table
+def run_positions(boxes: BoxSet, lo: np.ndarray, hi: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Positions ``[start, end)`` in ``boxes`` of its boxes with keys in ``[lo, hi)``
+    (contiguous, as the keys are sorted): from a dense prefix count of the collection
+    over the grid up to ``DENSE_COVER_DEPTH``, else by binary search."""
+    if boxes.depth <= DENSE_COVER_DEPTH:
+        below = np.zeros((1 << boxes.depth) + 1, np.int32)  # below[k]: boxes with key < k
+        below[boxes.keys + 1] = 1
+        np.cumsum(below, out=below)
+        return below[lo], below[hi]
+    return np.searchsorted(boxes.keys, lo), np.searchsorted(boxes.keys, hi)
 
 
 def box_map(f: Map, grid: BoxGrid, points: int | PointStrategy | Outer, *,

@@ -46,11 +46,11 @@ from vibrojax.setoriented import (
     Map,
     OuterBoxMap,
     box_map,
-    index_table,
     lookup,
     lookup_table,
     map_test_points,
-    rect_cells,
+    rect_runs,
+    run_positions,
 )
 
 __all__ = [
@@ -246,10 +246,10 @@ def transition_matrix(
 
 def _box_graph(boxmap: OuterBoxMap, boxes: BoxSet, progress: bool) -> TransferOperator:
     """The 0/1 box graph of an outer box map on ``boxes`` (see :func:`transition_matrix`),
-    assembled row by row straight into CSR form."""
+    assembled straight into CSR form: each rectangle is runs of consecutive keys, whose
+    boxes in the collection are runs of consecutive positions (:func:`rect_runs`)."""
     n = len(boxes)
     first, ext, outside = boxmap.rects(boxes)
-    table = index_table(boxes)
     count = np.prod(ext, axis=1)
     if count.sum() > MAX_GRAPH_CELLS:
         raise ValueError(
@@ -257,20 +257,16 @@ def _box_graph(boxmap: OuterBoxMap, boxes: BoxSet, progress: bool) -> TransferOp
             f"{count.mean():.0f} per box): the enclosures are too coarse for a box graph "
             f"(a discontinuous map, or boxes too large); use test points instead"
         )
-    indices, kept = [np.zeros(0, np.int64)], np.zeros(n, np.int64)
     with tqdm(total=n, desc="box graph", unit="box", disable=not progress) as bar:
-        for r0, r1, k in rect_cells(boxmap.grid, boxes.depth, first, ext):
-            pos = table[k] if table is not None else boxes.index_of(k)
-            keep = pos >= 0
-            c = count[r0:r1]
-            starts = np.minimum(np.cumsum(c) - c, max(keep.size - 1, 0))
-            run = np.add.reduceat(keep, starts) if keep.size else 0
-            kept[r0:r1] = np.where(c > 0, run, 0)
-            indices.append(pos[keep])
-            bar.update(r1 - r0)
-    indptr = np.concatenate([[0], np.cumsum(kept)])
-    cols = np.concatenate(indices).astype(indptr.dtype, copy=False)
-    counts = sp.csr_matrix((np.ones(cols.size, np.int64), cols, indptr), shape=(n, n))
+        rows, lo, hi = rect_runs(boxmap.grid, boxes.depth, first, ext)
+        start, end = run_positions(boxes, lo, hi)
+        length = (end - start).astype(np.int64)
+        kept = np.bincount(rows, weights=length, minlength=n).astype(np.int64)
+        indptr = np.concatenate([[0], np.cumsum(kept)])
+        offset = np.repeat(start.astype(np.int64) - (np.cumsum(length) - length), length)
+        indices = (np.arange(int(indptr[-1])) + offset).astype(np.int32)
+        bar.update(n)
+    counts = sp.csr_matrix((np.ones(indices.size, np.int64), indices, indptr), shape=(n, n))
     n_points = np.maximum(count + outside, 1)
     return TransferOperator(boxes, counts, n_points, boxmap.points)
 
@@ -294,14 +290,41 @@ def _perron(A: sp.csr_matrix) -> tuple[float, np.ndarray]:
         lam, v = float(w[i].real), V[:, i].real
     else:
         lazy = (sp.identity(n, format="csr") + A.T.tocsr()) * 0.5
-        w, V = spla.eigs(lazy, k=1, which="LM", v0=np.ones(n))
-        lam, v = float(2.0 * w[0].real - 1.0), V[:, 0].real
+        try:
+            w, V = spla.eigs(lazy, k=1, which="LM", v0=np.ones(n))
+            lam, v = float(2.0 * w[0].real - 1.0), V[:, 0].real
+        except spla.ArpackNoConvergence:  # crowded leading eigenvalues: Noda's iteration
+            lam, v = _noda(A.T.tocsc())
     v = np.clip(v * np.sign(v.sum()), 0.0, None)
     v = v / v.sum()
     residual = np.abs(A.T @ v - lam * v).sum()
     if residual > 1e-8:
         raise RuntimeError(f"Perron vector did not converge (residual {residual:.2e})")
     return lam, v
+
+
+def _noda(B: sp.csc_matrix, iterations: int = 50) -> tuple[float, np.ndarray]:
+    """Perron root and right Perron vector of an irreducible non-negative ``B`` by Noda's
+    iteration: for ``x > 0``, ``min (B x) / x <= lambda <= sigma = max (B x) / x``, and
+    ``x' = (sigma I - B)^-1 x`` (sparse LU) stays positive while the bracket closes
+    superlinearly, where ARPACK stalls on crowded leading eigenvalues (nearly periodic
+    classes). Stops at a relative bracket of ``1e-13``."""
+    m = B.shape[0]
+    eye = sp.identity(m, format="csc")
+    x = np.ones(m)
+    for _ in range(iterations):
+        ratio = (B @ x) / x
+        lo, hi = float(ratio.min()), float(ratio.max())
+        if hi - lo <= 1e-13 * hi:
+            break
+        try:
+            y = spla.splu(sp.csc_matrix(hi * eye - B)).solve(x)
+        except RuntimeError:  # sigma I - B singular: sigma is the root to working precision
+            break
+        if not (np.all(np.isfinite(y)) and np.all(y > 0)):
+            break
+        x = y / y.max()
+    return 0.5 * (lo + hi), x
 
 
 def _as_index(a: Sequence[int] | np.ndarray, n: int) -> np.ndarray:

@@ -34,3 +34,17 @@ def test_regime_map_smoke(tmp_path):
     for pair in res:
         assert (tmp_path / f"regime_map_{pair}.png").stat().st_size > 0
         assert len(res[pair]["dominant"]) == 2
+
+
+def test_morse_experiment_smoke(tmp_path):
+    import morse
+
+    res = morse.main(["--quick", "--out", str(tmp_path)])
+    for name in ("results.json", "henon_morse.png", "leslie_morse.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    for name, rows in res["maps"].items():
+        # the outer modes keep every orbit point; every mode finds an attractor
+        assert rows["outer, interval"]["outside"] == 0 and rows["outer, padded corners"][
+            "outside"] == 0, name
+        for row in rows.values():
+            assert row["attractors"] and row["morse"]["n_sets"] >= len(row["attractors"])

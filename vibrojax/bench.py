@@ -7,13 +7,17 @@ per second and the error against a float64 high-budget reference: impact time
 contact sequence (status, deflector-impact count) differs. Also a profile of
 where the time goes (setup, certified iterations, retry tiers, finish).
 
-Prints a table and writes results/bench/impact_map.{md,json}. Tests never assert
-timings; numbers are for the machine the bench ran on (printed in the header).
+Prints a table and writes results/bench/impact_map.{md,json}; the parameter-sweep
+throughput (sweep.{md,json}); and, when cmgdb is installed (or with ``--engine`` alone),
+the set-oriented engine on the Hénon and Leslie maps in every box-map mode beside
+CMGDB's Morse graph at the same depths (engine.{md,json}). Tests never assert timings;
+numbers are for the machine the bench ran on (printed in the header).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -196,21 +200,16 @@ def main(argv=None):
     ap.add_argument("--skip-sweep", action="store_true")
     ap.add_argument("--engine", action="store_true",
                     help="only the set-oriented engine on Henon and Leslie beside CMGDB")
+    ap.add_argument("--skip-engine", action="store_true",
+                    help="leave out the engine comparison (run by default when cmgdb is "
+                         "installed)")
     ap.add_argument("--depths", default="14,20,24", help="depths of --engine [14,20,24]")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, " \
               f"jax {jax.__version__} on {jax.devices()[0].platform}"
     if args.engine:
-        print(f"set-oriented engine beside CMGDB, machine: {machine}")
-        print(ENGINE_HEADER)
-        rows = bench_engine(tuple(int(d) for d in args.depths.split(",")))
-        with open(f"{args.out}/engine.json", "w") as fh:
-            json.dump({"machine": machine, "engine": rows}, fh, indent=1)
-        with open(f"{args.out}/engine.md", "w") as fh:
-            fh.write(f"machine: {machine}\n\n{ENGINE_HEADER}\n"
-                     + "\n".join(_fmt_engine(r) for r in rows) + "\n")
-        print(f"written: {args.out}/engine.md, {args.out}/engine.json")
+        _engine(args, machine)
         return
     if not args.skip_sweep:
         print(f"parameter sweep (mass ratio 5..1000), machine: {machine}")
@@ -246,6 +245,20 @@ def main(argv=None):
         fh.write(f"machine: {machine}\n\n{HEADER}\n" + "\n".join(_fmt_row(r) for r in rows) + "\n")
         fh.write("\nprofile (float64, budget 10): " + json.dumps(prof) + "\n")
     print(f"\nwritten: {args.out}/impact_map.md, {args.out}/impact_map.json")
+    if not args.skip_engine and importlib.util.find_spec("CMGDB") is not None:
+        _engine(args, machine)
+
+
+def _engine(args, machine: str) -> None:
+    print(f"\nset-oriented engine beside CMGDB, machine: {machine}")
+    print(ENGINE_HEADER)
+    rows = bench_engine(tuple(int(d) for d in args.depths.split(",")))
+    with open(f"{args.out}/engine.json", "w") as fh:
+        json.dump({"machine": machine, "engine": rows}, fh, indent=1)
+    with open(f"{args.out}/engine.md", "w") as fh:
+        fh.write(f"machine: {machine}\n\n{ENGINE_HEADER}\n"
+                 + "\n".join(_fmt_engine(r) for r in rows) + "\n")
+    print(f"written: {args.out}/engine.md, {args.out}/engine.json")
 
 
 ENGINE_HEADER = ("| map | depth | CMGDB padded corners, s | CMGDB attracting sets | mode | boxes | "

@@ -35,7 +35,16 @@ centre, ``r`` the radius (half widths) and ``u`` in ``[-1, 1]^n``:
 :class:`UniformGrid`, :class:`MonteCarlo`, :class:`QuasiMonteCarlo`, :class:`BoxFaces`
 (lower-case aliases ``uniform_grid`` etc.). An ``int`` ``k`` means ``MonteCarlo(k)``.
 The random strategy derives each box's points from its key and depth alone, so results
-never depend on chunking, sharding or call order.
+never depend on chunking, sharding or call order. :class:`Adaptive` places a lattice
+that follows the map's Jacobian (the engine computes it).
+
+Box maps
+--------
+Test points *sample* a box's image. :class:`Outer` describes an *enclosure* instead
+(padded corner images, a curvature bound, or interval arithmetic): every box meeting the
+enclosing rectangle is hit, so a covering cannot lose the set where the enclosure is
+rigorous. The engine (:func:`vibrojax.setoriented.box_map`) turns either into the box
+map it runs.
 """
 
 from __future__ import annotations

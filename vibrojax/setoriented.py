@@ -10,7 +10,9 @@ covering ``Q^(i)`` (Eq. (38)), repeating
    ``B <- {b in B : b intersects T(union B)}``.
 
 The image of a box is represented by the images of test points (footnote 1 of the paper:
-forward images, no inverse map needed). The work is done by :class:`BoxMap`: it jits ``f``
+forward images, no inverse map needed), or enclosed by a rectangle (:class:`OuterBoxMap`,
+for an :class:`~vibrojax.boxes.Outer` description; :func:`box_map` picks the kind). The
+sampled work is done by :class:`BoxMap`: it jits ``f``
 (vmapped, unless ``f`` is a batched map, see below), streams the test points through in
 chunks of bounded size, shards each chunk over all JAX devices, turns the images into box
 keys on the device and drops non-finite images and images outside the domain (key ``-1``).

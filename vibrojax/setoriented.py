@@ -296,9 +296,8 @@ class BoxMap:
         return unique_keys(np.concatenate(parts))
 
 
-#: Collections at depths up to this mark hit boxes in a dense table of ``2**depth`` flags
-#: (and look up box indices in one of ``2**depth`` int32): O(1) per image instead of a
-#: binary search; deeper ones sort and search.
+#: Sampled selection steps at depths up to this flag the image boxes in a dense table of
+#: ``2**depth`` flags (O(1) per image instead of a binary search).
 DENSE_DEPTH = 24
 #: Outer box maps find the boxes of a run of keys from a dense prefix count over the grid
 #: up to this depth (int32, 2**depth entries: 256 MB at 26), by binary search deeper.
@@ -313,7 +312,9 @@ class OuterBoxMap:
     rectangle ``R(b)`` enclosing ``f(b)``.
 
     The rectangles are computed on the device in batches of boxes (the lattice images, or
-    the interval enclosure); the cells of each rectangle are enumerated on the host.
+    the interval enclosure); on the host each rectangle is runs of consecutive keys
+    (:func:`rect_runs`), whose boxes in the collection are runs of positions, so the
+    selection and the box graph cost O(boxes + edges), not O(cells of the grid).
     Rectangles are clipped to the domain (periodic dimensions wrap); a rectangle with a
     non-finite bound, or none of whose lattice points is admissible (``f.admissible``),
     is empty (the box has no known image).

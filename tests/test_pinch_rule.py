@@ -548,3 +548,28 @@ def test_ensemble_picture_after_the_closure():
         half = 1.96 * rate.std(ddof=1) / math.sqrt(len(rate))
         print(f"{mu:5g}  {landed.mean():6.3f}  {1 - landed.mean():8.3f} ({relaunch.mean():.3f})"
               f"  {rate.mean():9.4g} ± {half:.2g}")
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_pinch_decision_does_not_depend_on_underflow(dtype):
+    # A plastic (non-separating) sequence decays geometrically; in float32 the velocities
+    # used to underflow after ~1800 sub-impacts and the pinch then looked separated
+    # (mu = 200, ball at rest, plunger arriving: float32 said "separated"). The decision
+    # is scale invariant, so it must equal the mpmath reference's in both precisions,
+    # whatever the magnitude of the arrival speed.
+    import jax
+
+    from vibrojax.models.free_mass import pinch_outcome
+
+    po = jax.jit(pinch_outcome)
+    for mu in (2.0, 20.0, 200.0, 1000.0):
+        for start in ((0.0, -1.0), (-1.0, -0.5), (-1.0, -1.0), (-0.3, -1.0)):
+            ref = R.pinch_outcome(mu, 0.9, 0.7, start)
+            for speed in (1.0, 1e-20, 1e20):
+                v0, q0 = (dtype(speed * s) for s in start)
+                r = po(mu, 0.9, 0.7, v0, q0)
+                assert bool(r[5]) == bool(ref[5]), (mu, start, speed, dtype)
+                if not ref[5]:  # plastic: everything ends at rest, momentum goes in
+                    assert float(r[0]) == 0.0 and float(r[1]) == 0.0
+                    tol = 1e-5 if dtype == np.float32 else 1e-11
+                    assert float(r[2]) == pytest.approx(speed * float(ref[2]), rel=tol)

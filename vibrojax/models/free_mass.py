@@ -199,25 +199,35 @@ def pinch_outcome(mu, alpha1, alpha2, v0, q0, iters: int = PINCH_ITERS):
         return vn, qn
 
     def body(_, c):
-        v, q, imp, eng, n, done, last_pb = c
+        # (v, q) are the velocities divided by the power of two ``scale``: the laws are
+        # homogeneous, so which contact acts does not depend on the scale, and keeping
+        # max(|v|, |q|) in [1/2, 1) stops the geometric decay of a plastic sequence from
+        # underflowing (in float32 after ~1800 sub-impacts, which then looked separated).
+        # Scaling by powers of two is exact (float64 results agree with unscaled ones to
+        # rounding: the compiler may contract the scaled arithmetic differently).
+        v, q, imp, eng, n, done, last_pb, scale = c
         approach_p = q - v < 0
         approach_d = (~approach_p) & (v < 0)
         vp, qp = pb(v, q)
         vn = jnp.where(approach_p, vp, jnp.where(approach_d, -a2 * v, v))
         qn = jnp.where(approach_p, qp, q)
-        imp = imp + jnp.where(approach_d, (1.0 + a2) * (-v), 0.0)
-        eng = eng + jnp.where(approach_d, 0.5 * (1.0 - a2 * a2) * v * v, 0.0)
+        imp = imp + jnp.where(approach_d, (1.0 + a2) * (-v) * scale, 0.0)
+        eng = eng + jnp.where(approach_d, 0.5 * (1.0 - a2 * a2) * v * v * scale * scale, 0.0)
         n = n + approach_d.astype(n.dtype)
         done_n = done | ~(approach_p | approach_d)
+        big = jnp.maximum(jnp.abs(vn), jnp.abs(qn))
+        e = jnp.where((big > 0) & jnp.isfinite(big), jnp.frexp(big)[1], 0)
+        vn, qn, scale_n = jnp.ldexp(vn, -e), jnp.ldexp(qn, -e), jnp.ldexp(scale, e)
         keep = done
         return (jnp.where(keep, v, vn), jnp.where(keep, q, qn), jnp.where(keep, c[2], imp),
                 jnp.where(keep, c[3], eng), jnp.where(keep, c[4], n), done_n,
-                jnp.where(keep, last_pb, approach_p))
+                jnp.where(keep, last_pb, approach_p), jnp.where(keep, scale, scale_n))
 
     z = jnp.zeros((), dt)
     init = (jnp.asarray(v0, dt), jnp.asarray(q0, dt), z, z, jnp.zeros((), jnp.int32),
-            jnp.zeros((), bool), jnp.zeros((), bool))
-    v, q, imp, eng, n, done, last_pb = lax.fori_loop(0, iters, body, init)
+            jnp.zeros((), bool), jnp.zeros((), bool), jnp.ones((), dt))
+    v, q, imp, eng, n, done, last_pb, scale = lax.fori_loop(0, iters, body, init)
+    v, q = v * scale, q * scale  # the velocities themselves (they may underflow now)
 
     # Closed-form tail (only used when not separated): bring the state to "before PB".
     vin = jnp.where(last_pb & (v < 0), v, 0.0)

@@ -16,33 +16,25 @@ lies still the releases of the hopping oscillator have x = u0 cos φ ∈ [−u0,
 the physical bound x ≥ u0 cos φ ≥ −u0 (ball above the deflector).
 
 Depth: cyclic bisection, so depth d has 2^d cells in Q, ``2^ceil((d-i)/4)`` along
-coordinate i. The default 18 (32 × 32 × 16 × 16 cells: boxes of 0.2 rad × 0.31 mm ×
-0.16 m/s × 0.63 m/s, 84 625 boxes) is the deepest that finishes in well under two
-minutes on the 2-core CPU with 32 Monte Carlo test points per box (80 s in all). The
-covering is a fat set (box-counting dimension about 3.5 in 4-D), so two more levels
-cost about 3.5 times more: ``--depth 20`` (296 158 boxes) takes 3.5 minutes. Test
-points are drawn from the admissible part of each box (ball above the deflector,
-ẏ ≤ ẋ + u0Ω sin φ).
+coordinate i; the default 18 gives 32 × 32 × 16 × 16 cells. The covering is a fat set in
+4-D, so each two more levels cost several times more. Test points are drawn from the
+admissible part of each box (ball above the deflector, ẏ ≤ ẋ + u0Ω sin φ).
 
-What the resolution does and does not resolve (numbers at depth 18 / 20):
+What the resolution does and does not resolve (the numbers of a run are in its
+``results.json``; the README quotes one):
 
-- the mean impulse rate under the Ulam invariant measure is −1.6 % / −0.1 % off the
-  identity, and the difference equals the Ulam momentum residual to rounding;
+- the mean impulse rate under the Ulam invariant measure differs from the identity by
+  the Ulam momentum residual, to rounding;
 - the 4-D box chain cannot separate the hopping curve (1-D) from the bouncing: the
-  boxes around it hold states whose ball is still bouncing when the plunger returns,
-  so saddle and curve are one closed class (leaking 0.19 % / 0.14 % per step out of
-  Q); the absorbing regime is therefore analysed on its own, as a map of the release
-  phase, where the identity holds to 6e-6;
-- the other closed classes are chatter boxes (steps of ~0.1 µs, 1–4 admissible test
+  boxes around it hold states whose ball is still bouncing when the plunger returns
+  (``hopping_boxes_in_main_class`` counts them), so the absorbing regime is analysed on
+  its own, as a map of the release phase;
+- the other closed classes are chatter boxes (steps of ~0.1 µs, a few admissible test
   points each), reported and set aside;
-- the transient's lifetime from the box chain (527 / 679 steps) is near the orbits'
-  (806 steps), but for the wrong reason: orbits leave the bouncing mostly through
-  *squeeze* sequences (the plunger pressing a ball at the deflector, gap shrinking
-  about 0.66 per step at fixed phase, zero flight time, then a plastic landing),
-  confined to x − u0 cos φ ≲ µm, far below a box (0.31 mm); the box chain lands only
-  7.8e-5 / 4.1e-5 per step (orbits: 1.24e-3) and loses its mass through the edge of Q
-  instead, after numerical diffusion in ẋ (a box, 0.16 m/s, is five times what one
-  impact changes the heavy oscillator's velocity).
+- the box chain's transient loses its mass mostly through the edge of Q after numerical
+  diffusion, not through the squeeze sequences by which orbits land (confined to
+  x − u0 cos φ ≲ µm, far below a box): compare its landing rate per step with the
+  orbits'.
 
 What is computed (all saved under ``results/attractor/``):
 
@@ -82,7 +74,7 @@ from vibrojax import drill_analysis as da
 from vibrojax import plot as vplot
 from vibrojax.boxes import BoxGrid, BoxSet, MonteCarlo
 from vibrojax.io import save_boxes, save_transfer
-from vibrojax.transfer import _perron
+from vibrojax.transfer import perron
 
 DEFAULT_DEPTH = 18
 #: A closed class whose steps last less than this on average is a chatter artefact: the
@@ -139,7 +131,7 @@ def _classes(T, atts, mu_fn) -> list[dict]:
     Q = T.substochastic
     rows = []
     for a in atts:
-        lam = _perron(Q[a][:, a])[0] if len(a) > 1 else float(Q[a[0], a[0]])
+        lam = perron(Q[a][:, a])[0] if len(a) > 1 else float(Q[a[0], a[0]])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             mu = mu_fn(a)
@@ -253,9 +245,6 @@ def main(argv: list[str] | None = None) -> dict:
     save_boxes(out / "covering", boxes, meta, points=pts)
     w = boxes.grid.width(boxes.depth)
     res["covering"] = {"depth": boxes.depth, "boxes": len(boxes), "points_per_box": args.points,
-                       "depth_why": "the deepest that finishes the whole script in well under "
-                                    "two minutes on 2 CPU cores (default 18); each 2 more "
-                                    "levels cost ~3.5x (box-counting dimension ~3.5)",
                        "cells_per_coordinate": boxes.grid.cells(boxes.depth).tolist(),
                        "box_widths": w.tolist(),
                        "fraction_of_Q": len(boxes) / 2.0**boxes.depth,
@@ -291,9 +280,6 @@ def main(argv: list[str] | None = None) -> dict:
         "main_class_share_of_covering": len(main_cls) / len(boxes),
         "hopping_boxes": int(hop.size),
         "hopping_boxes_in_main_class": int(np.isin(hop, main_cls).sum()),
-        "note": "the absorbing hopping curve and the chaotic saddle fall into one class at "
-                "this resolution: boxes around the curve hold states whose ball has not "
-                "come to rest before the plunger returns, and those go back to bouncing",
     }
     res["invariant_measure"] = {
         **rates, "leak_per_step": float(T.escape @ mu),

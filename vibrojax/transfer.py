@@ -63,6 +63,7 @@ __all__ = [
     "escape_rate",
     "invariant_measure",
     "mean_lifetime",
+    "perron",
     "pipeline_throughput",
     "transition_matrix",
 ]
@@ -274,14 +275,17 @@ def _box_graph(boxmap: OuterBoxMap, boxes: BoxSet, progress: bool) -> TransferOp
 # ----------------------------------------------------------------------------- spectra
 
 
-def _perron(A: sp.csr_matrix) -> tuple[float, np.ndarray]:
+def perron(A: sp.csr_matrix) -> tuple[float, np.ndarray]:
     """Perron root ``lambda`` and left Perron vector ``v >= 0``, ``sum v = 1``, of a
     non-negative square matrix: ``v A = lambda v``.
 
     Small matrices are solved densely. Otherwise ARPACK finds the eigenvalue of largest
     modulus of the lazy matrix ``(I + A) / 2``: for ``|mu| <= lambda``,
     ``|1 + mu| < 1 + lambda`` unless ``mu = lambda``, so this is ``(1 + lambda) / 2``
-    even when ``A`` is periodic (e.g. has eigenvalues ``-lambda``).
+    even when ``A`` is periodic (e.g. has eigenvalues ``-lambda``). Where ARPACK does
+    not converge (leading eigenvalues crowded on a circle: a slowly mixing, nearly
+    periodic class), Noda's iteration takes over. RuntimeError if the residual of the
+    result exceeds 1e-8.
     """
     n = A.shape[0]
     if n <= DENSE_MAX:
@@ -417,7 +421,7 @@ def attractors(
     candidate = recurrent & full
     qsd: dict[int, tuple] = {}  # Perron root and vector of the leaking candidates
     for a in _members(label, recurrent & ~full & (bound >= 1.0 - max_escape)):
-        lam, v = _perron(Q[a][:, a])
+        lam, v = perron(Q[a][:, a])
         if 1.0 - lam <= max_escape:
             candidate[label[a[0]]] = True
             qsd[int(label[a[0]])] = (lam, v)
@@ -554,7 +558,7 @@ def invariant_measure(
     The stationary distributions of ``P`` are the convex combinations of those of the
     closed classes of its graph (transient boxes carry no mass). Each class measure is
     the left Perron vector of the (irreducible, stochastic) restriction of ``P`` to the
-    class (``_perron``). With ``attractor`` (an index array, e.g. from
+    class (:func:`perron`). With ``attractor`` (an index array, e.g. from
     :func:`attractors`) the measure of that class is returned. Otherwise, with a single
     closed class, its (unique) measure; with several, the long-time distribution of the
     chain started from the uniform (Lebesgue) measure on the boxes: the class measures
@@ -587,7 +591,7 @@ def invariant_measure(
 def _class_measure(T: TransferOperator, idx: np.ndarray) -> np.ndarray:
     """Left Perron vector of ``P`` restricted to the boxes ``idx``, zero elsewhere;
     warns when it is only quasi-stationary with a loss above ``QUASI_WARN`` per step."""
-    lam, v = _perron(T.matrix[idx][:, idx])
+    lam, v = perron(T.matrix[idx][:, idx])
     if lam < 1.0 - QUASI_WARN:
         warnings.warn(
             f"no closed class: the measure is quasi-stationary, the Ulam matrix loses a "
@@ -635,7 +639,7 @@ def _transient_spectrum(
     t = np.flatnonzero(transient)
     if t.size == 0:
         raise ValueError("no transient boxes: every box lies in an attractor")
-    lam, v = _perron(T.substochastic[t][:, t])
+    lam, v = perron(T.substochastic[t][:, t])
     nu = np.zeros(n)
     nu[t] = v
     return lam, nu

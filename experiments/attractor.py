@@ -85,6 +85,18 @@ CHATTER_FLIGHT = 1e-5
 TRANSIENT = 100
 
 
+def _lifetime_ci(steps: float, events: int, level: float = 0.95) -> list[float]:
+    """Confidence interval of an exponential mean lifetime from ``events`` observed ends
+    in ``steps`` steps of exposure (right-censored orbits included): the exact
+    chi-square interval [2 S / chi2(1 - a/2; 2k), 2 S / chi2(a/2; 2k + 2)]."""
+    from scipy.stats import chi2
+
+    a = 1.0 - level
+    lo = 2 * steps / chi2.ppf(1 - a / 2, 2 * events) if events else 0.0
+    hi = 2 * steps / chi2.ppf(a / 2, 2 * events + 2)
+    return [float(lo), float(hi)]
+
+
 def _orbits(model, n_orbits: int, t_end: float, rng: np.random.Generator) -> dict:
     """Lifetime of the bouncing before the first plastic landing, from the seed's
     initial condition and ``n_orbits - 1`` like it (x0 in [0.5, 2] mm, ẏ0 = −1 mm/s,
@@ -117,6 +129,8 @@ def _orbits(model, n_orbits: int, t_end: float, rng: np.random.Generator) -> dic
         "landed": landed,
         "landing_probability_per_step": landed / legs,
         "mean_lifetime_steps": legs / max(landed, 1),
+        # exponential lifetimes, `landed` events in `legs` steps: exact chi-square interval
+        "mean_lifetime_steps_ci95": _lifetime_ci(legs, landed),
         "mean_lifetime_s": flight / max(landed, 1),
         "mean_flight_time_s": flight / legs,
         "impulse_rate_bouncing": imp / flight,
@@ -409,7 +423,10 @@ def _report(res: dict) -> None:
     print(f"transient: escape rate {tr['escape_rate_per_step']:.3g}/step "
           f"({tr['escape_rate_per_s']:.3g}/s), mean lifetime {tr['mean_lifetime_steps']:.0f} "
           f"steps = {tr['mean_lifetime_s']:.3g} s; by landing {tr['escape_by_landing_per_step']:.2g}"
-          f"/step; orbits: lifetime {res['orbits']['mean_lifetime_steps']:.0f} steps = "
+          f"/step; orbits ({len(res['orbits']['steps_to_landing'])}): lifetime "
+          f"{res['orbits']['mean_lifetime_steps']:.0f} steps [95 % CI "
+          f"{res['orbits']['mean_lifetime_steps_ci95'][0]:.0f}-"
+          f"{res['orbits']['mean_lifetime_steps_ci95'][1]:.0f}] = "
           f"{res['orbits']['mean_lifetime_s']:.3g} s")
     print(f"hopping: impulse rate {hp['impulse_rate']:.2f} vs {hp['impulse_identity']:.2f} "
           f"({100 * hp['impulse_rate_relative_error']:+.3f} %, bound "

@@ -5,13 +5,14 @@ plunger u(t) from the seed's initial conditions (t0 = 0, x0 = 1 mm, ẋ0 = 0,
 Writes results/time_series/fig4_55ms.png, fig5_detail_10ms.png,
 fig6_multiple_impact.png, fig7_550ms.png and summary.json.
 
-    python experiments/time_series.py [--t-end 0.55] [--out results/time_series]
+    python experiments/time_series.py [--t-end 0.55] [--out results/time_series] [--ensemble 64]
 
 Long orbits are chaotic: two correct implementations separate after ~10 ms of
 simulated time (physics.md), so the figures agree with the seed's qualitatively
 (the fall of the oscillator, the ball's bouncing frequency rising as the gap
 closes, multiple impacts at the plunger, the climb back to a few mm), not line by
-line.
+line. Hence x(45 ms), which the seed quotes, is reported as a distribution over orbits
+whose initial height is perturbed at rounding level, with the seed's value placed in it.
 """
 
 from __future__ import annotations
@@ -35,6 +36,25 @@ import vibrojax as vj
 from vibrojax import Status
 
 SEED_Z0 = (0.0, 1e-3, 0.0, -1e-3)
+
+
+#: The seed's value of the oscillator position at 45 ms (its Fig. 4), mm.
+SEED_X45_MM = 2.3
+
+
+def x_at_45ms(model, n: int) -> dict:
+    """x(45 ms) over ``n`` orbits whose initial height differs from the seed's by
+    0..n-1 units in the last place (``vibrojax.transient.rounding_perturbations``): a
+    chaotic orbit's value at 45 ms is a draw from this distribution, not a result. Returns
+    the quantiles (mm) and where the seed's 2.3 mm falls in it."""
+    z0 = vj.transient.rounding_perturbations(n, SEED_Z0)
+    xs = np.array([vj.reconstruct(vj.simulate(model, z, t_end=0.046), np.array([0.045]))["x"][0]
+                   for z in z0]) * 1e3
+    q = np.quantile(xs, [0.1, 0.25, 0.5, 0.75, 0.9])
+    return {"orbits": n, "perturbation": "x0 + j ulp, j = 0..n-1", "mm": xs.tolist(),
+            "quantiles_10_25_50_75_90_mm": q.tolist(), "min_mm": float(xs.min()),
+            "max_mm": float(xs.max()), "seed_mm": SEED_X45_MM,
+            "seed_value_percentile": float(100.0 * np.mean(xs <= SEED_X45_MM))}
 
 
 def _plot(orbit, t0, t1, n, path, title, show_u=False, marks=None):
@@ -76,6 +96,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--t-end", type=float, default=0.55, help="simulated time (s)")
     ap.add_argument("--out", default="results/time_series")
+    ap.add_argument("--ensemble", type=int, default=64,
+                    help="orbits from the seed's state perturbed at rounding level, for "
+                         "x(45 ms) [64]")
     args = ap.parse_args(argv)
     if not args.t_end > 0.06:
         ap.error("--t-end must exceed 0.06 s (Fig. 4 shows 55 ms)")
@@ -107,12 +130,19 @@ def main(argv=None):
         "model": model.to_dict(), "z0": SEED_Z0, "t_end": float(T), "impacts": len(orbit),
         "status_counts": {Status(i).name: int((st == i).sum()) for i in np.unique(st)},
         "multiple_impact_times_s": mi,
-        "x_at_45ms_mm": float(vj.reconstruct(orbit, np.array([0.045]))["x"][0] * 1e3),
+        "x_at_45ms": x_at_45ms(model, args.ensemble),
         "deflector_impulse_sum": imp, "momentum_balance_rhs": rhs,
     }
     with open(f"{args.out}/summary.json", "w") as fh:
         json.dump(summary, fh, indent=2)
-    print(json.dumps(summary, indent=2))
+    x45 = summary["x_at_45ms"]
+    printed = {k: v for k, v in summary.items() if k != "x_at_45ms"}
+    print(json.dumps(printed, indent=2))
+    lo, q1, med, q3, hi = x45["quantiles_10_25_50_75_90_mm"]
+    print(f"x(45 ms) over {x45['orbits']} orbits perturbed at rounding level: median "
+          f"{med:.2f} mm, quartiles {q1:.2f}-{q3:.2f}, 10-90 % {lo:.2f}-{hi:.2f}, range "
+          f"{x45['min_mm']:.2f}-{x45['max_mm']:.2f} mm; the seed's {SEED_X45_MM} mm is at "
+          f"the {x45['seed_value_percentile']:.0f}th percentile")
     print(f"figures written to {args.out}/")
 
 

@@ -88,9 +88,13 @@ def test_invariant_measure_gives_the_momentum_identity(drill):
     # less than a box (0.31 m/s here). Measured with 32 points/box: +5.6 % at depth 12,
     # -1.6 % at 18, -0.1 % at 20; here (depth 16, 16 points) +1.7 %, and -2.7 %, -2.1 %
     # with two other test-point seeds. The tolerance, 8 %, is three times that spread.
-    model, T = drill["model"], drill["T"]
+    model, T, orbit = drill["model"], drill["T"], drill["orbit"]
     R = da.impulse_identity(model)
-    assert math.isclose(R, 201 * 9.81 + 2000, rel_tol=1e-12)
+    # R against the map's own impulses along the fixture's orbit: sum J = R sum T + dP
+    Z, mu_ = orbit.states, float(model.mass_ratio)
+    dP = (Z[-1, 3] + mu_ * Z[-1, 2]) - (Z[0, 3] + mu_ * Z[0, 2])
+    J, Tf = np.asarray(orbit.info.deflector_impulse), np.asarray(orbit.info.flight_time)
+    assert math.isclose(J.sum(), R * Tf.sum() + dP, rel_tol=1e-9)
     atts = vj.attractors(T, max_escape=0.01)
     main = max(atts, key=len)
     assert len(main) > 0.5 * len(T)

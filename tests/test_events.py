@@ -89,4 +89,5 @@ def test_taylor_shift_small_steps_no_cancellation():
         ex = mp.mpf(g1) * h + c2 * mp.mpf(h) ** 2 + amp * (mp.cos(phi) - mp.cos(phi + mp.mpf(h))
                                                            - mp.mpf(h) * mp.sin(phi))
     assert abs(float(out[0]) - float(ex)) <= 1e-14 * abs(float(ex))
-    assert np.isfinite(exact)
+    # the naive closed form cancels catastrophically here (the point of the shift)
+    assert abs(exact - float(ex)) > 1e-8 * abs(float(ex))

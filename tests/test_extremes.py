@@ -40,8 +40,8 @@ def _check_orbit(model, z0, n, n_ref=60, t_end=None):
 @pytest.mark.parametrize("mu", [1.0, 10.0, 1e6])
 def test_extreme_mass_ratios(mu):
     orb = _check_orbit(vj.FreeMassDrill(mass_ratio=mu), SEED_Z0, 400)
-    if mu == 10.0:
-        assert np.any(orb.status == Status.PINCH) or np.any(orb.status == Status.OK)
+    if mu == 10.0:  # a heavy ball: the pinch separates and relaunches it, nothing lands
+        assert np.any(orb.status == Status.PINCH) and not np.any(orb.status == Status.LANDED)
 
 
 @pytest.mark.parametrize("a1,a2", [(0.0, 0.7), (1.0, 0.7), (0.9, 0.0), (0.9, 1.0), (0.0, 0.0)])

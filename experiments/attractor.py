@@ -73,7 +73,7 @@ import vibrojax as vj
 from vibrojax import drill_analysis as da
 from vibrojax import plot as vplot
 from vibrojax.boxes import BoxGrid, BoxSet, MonteCarlo
-from vibrojax.io import save_boxes, save_transfer
+from vibrojax.io import checkpointed_attractor, save_boxes, save_transfer
 from vibrojax.transfer import perron
 
 DEFAULT_DEPTH = 18
@@ -251,8 +251,8 @@ def main(argv: list[str] | None = None) -> dict:
     # 2. covering
     t0 = time.perf_counter()
     f = da.box_map(model)
-    boxes = vj.relative_attractor(f, grid, args.depth, pts, progress=progress,
-                                  checkpoint=out / ".covering_checkpoint", chunk=args.chunk)
+    boxes = checkpointed_attractor(out / ".covering_checkpoint", f, grid, args.depth, pts,
+                                   progress=progress, chunk=args.chunk)
     timings["covering"] = time.perf_counter() - t0
     meta = {"model": model.to_dict(), "domain_why": res["domain"]["why"],
             "algorithm": "relative_attractor", "coordinates": list(da.COORDINATES)}

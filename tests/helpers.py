@@ -1,4 +1,5 @@
-"""Shared test helpers: comparison of the fast map with the mpmath reference."""
+"""Shared test helpers: the problem zoo (the maps, grids and initial state the tests share,
+each defined once) and the comparison of the fast map with the mpmath reference."""
 
 import math
 
@@ -8,6 +9,67 @@ import reference as R
 
 import vibrojax as vj
 from vibrojax import Status
+
+# ------------------------------------------------------------------------- problem zoo
+
+#: The classic Hénon parameters (a, b) (Hénon 1976).
+HENON_A, HENON_B = 1.4, 0.3
+#: The box grid the tests cover the Hénon attractor on (`vibrojax.maps.henon_grid` is wider).
+HENON_GRID = vj.BoxGrid([-1.5, -0.4], [1.5, 0.4])
+#: The unit interval [0, 1) as a one-dimensional box grid.
+UNIT = vj.BoxGrid([0.0], [1.0])
+#: The seed's initial state (φ, x, ẋ⁺, ẏ⁺): x0 = 1 mm, ẏ0 = −1 mm/s (seed Sec. 3).
+SEED_Z0 = (0.0, 1e-3, 0.0, -1e-3)
+
+
+def henon(z, a=HENON_A, b=HENON_B):
+    """The Hénon map (x, y) ↦ (1 − a x² + y, b x) of one state ``z`` (2,), in jax.numpy."""
+    return jnp.stack([1.0 - a * z[0] ** 2 + z[1], b * z[0]])
+
+
+def henon_with(a, b):
+    """The Hénon point map with parameters (a, b): :func:`henon` with them bound."""
+    return lambda z: henon(z, a, b)
+
+
+def henon_rows(z, a=HENON_A, b=HENON_B):
+    """The Hénon map on a batch ``z`` (B, 2) at once (the engine calls it without vmap)."""
+    return jnp.stack([1.0 - a * z[:, 0] ** 2 + z[:, 1], b * z[:, 0]], axis=-1)
+
+
+#: The batched Hénon map as the engine's map type.
+henon_batched = vj.Map(henon_rows, batched=True)
+
+
+def henon_np(z, a=HENON_A, b=HENON_B):
+    """The Hénon map in numpy (independent of jax) on states along the last axis (..., 2)."""
+    z = np.asarray(z)
+    return np.stack([1.0 - a * z[..., 0] ** 2 + z[..., 1], b * z[..., 0]], axis=-1)
+
+
+def henon_orbit(n, transient=1000, z0=(0.1, 0.1), a=HENON_A, b=HENON_B):
+    """``n`` Hénon states after ``transient`` steps from ``z0`` (2,) or (k, 2), iterated with
+    :func:`henon_np`: shape (n, 2), or (n, k, 2) for k starts (step-major)."""
+    z = np.array(z0, dtype=np.float64)
+    out = np.empty((n, *z.shape))
+    for i in range(transient + n):
+        z = henon_np(z, a, b)
+        if i >= transient:
+            out[i - transient] = z
+    return out
+
+
+def logistic(x):
+    """The logistic map x ↦ 4x(1 − x), onto [0, 1], invariant density 1/(π√(x(1 − x)))."""
+    return 4.0 * x * (1.0 - x)
+
+
+def tent(x):
+    """The open tent map x ↦ 3 min(x, 1 − x): the middle third leaves [0, 1] each step."""
+    return 3.0 * jnp.minimum(x, 1.0 - x)
+
+
+# ------------------------------------------------------------- the map vs the reference
 
 
 def compare_to_reference(model, states, rtol_t=1e-10):
@@ -60,3 +122,14 @@ def compare_to_reference(model, states, rtol_t=1e-10):
             bad.append((i, "hits", int(info.deflector_hits[i]), ref["deflector_hits"],
                         ref["events"]))
     return st, bad
+
+
+# ------------------------------------------------------------------------ output files
+
+
+def png_size(path):
+    """(width, height) of a PNG file, after checking its signature and IHDR header chunk."""
+    with open(path, "rb") as fh:
+        head = fh.read(24)
+    assert head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR", f"{path}: not a PNG"
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")

@@ -7,6 +7,7 @@ dense point samples of boxes, finite-difference Jacobians, hand-built box graphs
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from helpers import UNIT, henon_np, logistic
 
 import vibrojax as vj
 from vibrojax import maps
@@ -54,7 +55,7 @@ def test_rigorous_bounds_enclose_dense_samples(mode):
         lo, hi, ext = _rect_bounds(box_map(maps.henon, grid, mode), boxes)
         c, r = boxes.centers(), boxes.radius
         x = c[:, None, :] + r * rng.uniform(-1, 1, (len(boxes), 2000, 2))
-        y = np.stack([1 - 1.4 * x[..., 0] ** 2 + x[..., 1], 0.3 * x[..., 0]], -1)
+        y = henon_np(x)
         inside_domain = np.all((y >= grid.lower) & (y < grid.upper), axis=-1)
         ok = np.all((y >= lo[:, None]) & (y <= hi[:, None]), axis=-1)
         assert np.all(ok | ~inside_domain), depth
@@ -123,18 +124,13 @@ def test_outer_coverings_keep_every_orbit_point_to_depth_26(name):
 
 def test_logistic_outer_covering_is_the_whole_interval():
     # r = 4: the relative attractor of [0, 1] is [0, 1]; |f''| = 8
-    grid = BoxGrid([0.0], [1.0])
-
-    def logistic(x):
-        return 4.0 * x * (1.0 - x)
-
     for mode in (Outer(curvature=8.0), Outer("interval")):
         boxes = None
         for depth in (4, 8, 12, 16, 18):
-            boxes = vj.relative_attractor(logistic, grid, depth, mode, start=boxes,
+            boxes = vj.relative_attractor(logistic, UNIT, depth, mode, start=boxes,
                                           progress=False)
             assert len(boxes) == 2**depth, (mode, depth)
-    thin = vj.relative_attractor(logistic, grid, 18, MonteCarlo(4), progress=False)
+    thin = vj.relative_attractor(logistic, UNIT, 18, MonteCarlo(4), progress=False)
     assert len(thin) < 2**18  # the sampled covering thins (boxes near the fold are missed)
 
 
@@ -174,9 +170,7 @@ def test_adaptive_grid_follows_the_jacobian():
     for j in range(2):
         e = np.zeros(2)
         e[j] = h
-        fp = np.stack([1 - 1.4 * (c + e)[:, 0] ** 2 + (c + e)[:, 1], 0.3 * (c + e)[:, 0]], 1)
-        fm = np.stack([1 - 1.4 * (c - e)[:, 0] ** 2 + (c - e)[:, 1], 0.3 * (c - e)[:, 0]], 1)
-        J[:, :, j] = (fp - fm) / (2 * h)
+        J[:, :, j] = (henon_np(c + e) - henon_np(c - e)) / (2 * h)
     stretch = 3.0 * np.max(np.abs(J) * w[None, None, :] / w[None, :, None], axis=1)
     m = np.clip(1 + np.ceil(stretch - 1e-9), 2, 64)
     shrink = np.minimum(1, (64 / m.prod(1)) ** 0.5)
@@ -208,21 +202,18 @@ def test_box_map_modes_validate_and_round_trip(tmp_path):
     with pytest.raises(ValueError, match="exceeds max_points"):
         Adaptive(8, min_per_dim=3).count(2)
 
-    def batched(z):
-        return z
-
-    batched.batched = True
+    batched = vj.Map(lambda z: z, batched=True)
     with pytest.raises(ValueError, match="point map"):
         box_map(batched, maps.henon_grid(), Outer("interval"))
     # a checkpointed outer covering resumes to the same result
     grid = maps.henon_grid()
     full = vj.relative_attractor(maps.henon, grid, 12, Outer(), progress=False)
-    vj.relative_attractor(maps.henon, grid, 8, Outer(), progress=False, checkpoint=tmp_path / "c")
-    again = vj.relative_attractor(maps.henon, grid, 12, Outer(), progress=False,
-                                  checkpoint=tmp_path / "c")
+    vj.io.checkpointed_attractor(tmp_path / "c", maps.henon, grid, 8, Outer(), progress=False)
+    again = vj.io.checkpointed_attractor(tmp_path / "c", maps.henon, grid, 12, Outer(),
+                                         progress=False)
     assert again == full
     with pytest.raises(ValueError, match="test points"):
-        vj.relative_attractor(maps.henon, grid, 12, 16, progress=False, checkpoint=tmp_path / "c")
+        vj.io.checkpointed_attractor(tmp_path / "c", maps.henon, grid, 12, 16, progress=False)
 
 
 # ------------------------------------------------------------------ attractors by default
@@ -258,10 +249,9 @@ def test_default_attractors_henon_and_leslie_to_depth_24(henon_orbit, leslie_orb
 
 
 def _operator(counts: np.ndarray, n_points: np.ndarray) -> TransferOperator:
-    grid = BoxGrid([0.0], [1.0])
     n = counts.shape[0]
     depth = int(np.ceil(np.log2(n)))
-    boxes = BoxSet(grid, depth, np.arange(n))
+    boxes = BoxSet(UNIT, depth, np.arange(n))
     return TransferOperator(boxes, sp.csr_matrix(counts), n_points)
 
 

@@ -10,23 +10,25 @@ import mpmath as mp
 import numpy as np
 import pytest
 import reference as R
+from helpers import (
+    HENON_A,
+    HENON_B,
+    SEED_Z0,
+    UNIT,
+    henon,
+    henon_np,
+    henon_orbit,
+    henon_with,
+    logistic,
+)
 
 import vibrojax as vj
 from vibrojax import classify as C
 from vibrojax.boxes import MonteCarlo
 
-A_HENON, B_HENON = 1.4, 0.3
 #: Largest Lyapunov exponent of the Hénon map (a, b) = (1.4, 0.3), per iteration
 #: (J. C. Sprott, Chaos and Time-Series Analysis, Oxford 2003, Appendix A: 0.41922).
 HENON_LAMBDA = 0.41922
-
-
-def henon(a=A_HENON, b=B_HENON):
-    return lambda z: jnp.array([1.0 - a * z[0] ** 2 + z[1], b * z[0]])
-
-
-def henon_np(z, a, b):
-    return np.array([1.0 - a * z[0] ** 2 + z[1], b * z[0]])
 
 
 def henon_period_two(a, b):
@@ -58,19 +60,19 @@ def same_multipliers(a, b, rtol):
 
 def test_henon_lyapunov_spectrum_published_value_and_determinant_invariant():
     z0 = np.array([[0.1, 0.1], [0.2, 0.0], [-0.3, 0.1], [0.5, 0.1]])
-    ly = C.lyapunov_spectrum(henon(), z0, 20_000, discard=1000)
+    ly = C.lyapunov_spectrum(henon, z0, 20_000, discard=1000)
     mean, ci = C.mean_confidence_interval(ly.largest)
     assert abs(mean - HENON_LAMBDA) < 0.005
     assert ci < 0.01
     # |R_11 R_22| = |det J| = b at every step: the spectrum sums to log b exactly
-    np.testing.assert_allclose(ly.logs.sum(axis=-1), math.log(B_HENON), atol=1e-12)
-    np.testing.assert_allclose(ly.exponents.sum(axis=-1), math.log(B_HENON), atol=1e-12)
+    np.testing.assert_allclose(ly.logs.sum(axis=-1), math.log(HENON_B), atol=1e-12)
+    np.testing.assert_allclose(ly.exponents.sum(axis=-1), math.log(HENON_B), atol=1e-12)
     assert np.all(ly.exponents[:, 0] > ly.exponents[:, 1])
 
 
 def test_logistic_map_exponent_is_ln2():
     z0 = np.random.default_rng(0).uniform(0.1, 0.9, (8, 1))
-    ly = C.lyapunov_exponent(lambda z: 4.0 * z * (1.0 - z), z0, 20_000)
+    ly = C.lyapunov_exponent(logistic, z0, 20_000)
     np.testing.assert_allclose(ly.largest, math.log(2.0), atol=1e-3)
 
 
@@ -79,10 +81,11 @@ def test_exponents_on_a_stable_cycle_are_log_multipliers_over_period(jacobian):
     # a = 0.6: the period-2 orbit is stable with complex multipliers of modulus b, so both
     # exponents per step are (1/2) log b
     a = 0.6
-    pts, lam = henon_period_two(a, B_HENON)
-    ly = C.lyapunov_spectrum(henon(a), pts[0] + 0.01, 4000, discard=200, jacobian=jacobian)
-    np.testing.assert_allclose(np.abs(lam), B_HENON, rtol=1e-12)
-    np.testing.assert_allclose(ly.exponents, 0.5 * math.log(B_HENON), atol=2e-3)
+    pts, lam = henon_period_two(a, HENON_B)
+    ly = C.lyapunov_spectrum(henon_with(a, HENON_B), pts[0] + 0.01, 4000, discard=200,
+                             jacobian=jacobian)
+    np.testing.assert_allclose(np.abs(lam), HENON_B, rtol=1e-12)
+    np.testing.assert_allclose(ly.exponents, 0.5 * math.log(HENON_B), atol=2e-3)
 
 
 # ----------------------------------------------------------------------- periodic orbits
@@ -91,9 +94,9 @@ def test_exponents_on_a_stable_cycle_are_log_multipliers_over_period(jacobian):
 @pytest.mark.parametrize("a", [1.4, 0.6])
 @pytest.mark.parametrize("jacobian", ["ad", "fd"])
 def test_henon_period_two_orbit_against_closed_form(a, jacobian):
-    b = B_HENON
+    b = HENON_B
     pts, lam = henon_period_two(a, b)
-    po = C.periodic_orbit(henon(a, b), pts[0] + np.array([0.02, -0.01]), 2, jacobian=jacobian)
+    po = C.periodic_orbit(henon_with(a, b), pts[0] + np.array([0.02, -0.01]), 2, jacobian=jacobian)
     assert po.converged and po.residual <= 1e-12
     start = int(np.argmin(np.abs(po.orbit[:, 0] - pts[0, 0])))
     np.testing.assert_allclose(np.roll(po.orbit, -start, axis=0), pts, atol=1e-10)
@@ -137,16 +140,13 @@ def test_period_three_orbit_on_a_circle_needs_the_phase_wrap():
 
 
 def test_find_period_on_a_stable_cycle_and_on_chaos():
-    for a, expected in ((0.6, 2), (A_HENON, None)):
-        z, tail = np.array([0.1, 0.1]), []
-        for _ in range(2000):
-            z = henon_np(z, a, B_HENON)
-            tail.append(z)
-        assert C.find_period(np.array(tail), 16, 1e-9) == expected
+    for a, expected in ((0.6, 2), (HENON_A, None)):
+        tail = henon_orbit(2000, transient=0, a=a)  # from (0.1, 0.1)
+        assert C.find_period(tail, 16, 1e-9) == expected
 
 
 def test_bad_input_raises():
-    f = henon()
+    f = henon
     with pytest.raises(ValueError, match="period"):
         C.periodic_orbit(f, [0.0, 0.0], 0)
     with pytest.raises(ValueError, match="jacobian"):
@@ -161,7 +161,7 @@ def test_bad_input_raises():
         C.lyapunov_spectrum(f, [0.0, 0.0], 10, m=3)
     with pytest.raises(ValueError, match="more than max_period"):
         C.find_period(np.zeros((3, 2)), 5)
-    boxes = vj.BoxGrid([0.0], [1.0]).full(3)
+    boxes = UNIT.full(3)
     with pytest.raises(ValueError, match="overlaps"):
         C.merge_touching(boxes, [np.array([1, 2]), np.array([2])])
     with pytest.raises(ValueError, match="non-empty"):
@@ -231,7 +231,7 @@ def test_artefacts_are_set_aside_before_merging():
         right = jnp.where(x < 0.3125, x + 1e-3, 0.34 + 0.5 * (x - 0.34))
         return jnp.array([jnp.where(x < 0.25, 0.2 + 0.5 * (x - 0.2), right)])
 
-    boxes = vj.BoxGrid([0.0], [1.0]).full(4)  # boxes of 1/16: 0.25 and 0.3125 are edges
+    boxes = UNIT.full(4)  # boxes of 1/16: 0.25 and 0.3125 are edges
     T = vj.transition_matrix(g, boxes, MonteCarlo(1), progress=False)
     atts = vj.attractors(T)
     drift = boxes.index_of(np.array([4]))[0]
@@ -280,7 +280,7 @@ def drill_fd_jacobian(model, z, h):
 @pytest.fixture(scope="module")
 def bouncing():
     """The QR estimate along 300 steps of the seed's chaotic bouncing (its orbit too)."""
-    return C.drill_lyapunov(MODEL, [0.0, 1e-3, 0.0, -1e-3], 300)
+    return C.drill_lyapunov(MODEL, SEED_Z0, 300)
 
 
 def test_drill_jacobian_through_the_root_finder_matches_richardson_differences(bouncing):

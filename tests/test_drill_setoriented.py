@@ -13,6 +13,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import SEED_Z0, png_size
 
 import vibrojax as vj
 from vibrojax import drill_analysis as da
@@ -31,7 +32,7 @@ def drill():
     f = da.box_map(model)
     boxes = vj.relative_attractor(f, da.drill_grid(), DEPTH, POINTS, progress=False, chunk=CHUNK)
     T = vj.transition_matrix(f, boxes, POINTS, progress=False, chunk=CHUNK)
-    orbit = vj.simulate(model, [0.0, 1e-3, 0.0, -1e-3], t_end=3.0)
+    orbit = vj.simulate(model, SEED_Z0, t_end=3.0)
     return {"model": model, "f": f, "boxes": boxes, "T": T, "orbit": orbit}
 
 
@@ -183,19 +184,26 @@ def test_cli_end_to_end(tmp_path):
     assert r.returncode == 0, r.stderr
     written = [Path(p) for p in r.stdout.split()]
     assert {p.name for p in written} == {"covering.npz", "covering_fig8.png", "covering_fig9.png"}
-    assert all(p.exists() and p.stat().st_size > 0 for p in written)
+    assert all(min(png_size(p)) > 0 for p in written if p.suffix == ".png")
     assert (out / "covering.json").exists()
+    cov = load_boxes(out / "covering")
+    assert cov.depth == 6 and cov.grid == da.drill_grid() and 0 < len(cov) < 2**6
+    assert load_header(out / "covering")["points"] == MonteCarlo(4, seed=0).to_dict()
     r = _cli("matrix", str(out / "covering.npz"), "--chunk", "512", "--no-progress", cwd=ROOT,
              cache=cache)
     assert r.returncode == 0, r.stderr
     assert Path(r.stdout.split()[0]) == out / "transfer.npz"
     T = load_transfer(out / "transfer")
     assert load_header(out / "transfer")["meta"]["model"] == vj.FreeMassDrill().to_dict()
-    assert T.boxes == load_boxes(out / "covering") and "deflector_impulse" in T.observables
+    assert T.boxes == cov and "deflector_impulse" in T.observables
+    np.testing.assert_array_equal(T.n_points, 4)  # the covering's 4 points per box
+    assert np.all(T.escape >= 0) and np.all(T.escape <= 1)
+    np.testing.assert_array_equal(np.asarray(T.counts.sum(axis=1)).ravel(), T.kept)
     r = _cli("basins", str(out / "transfer.npz"), "--project", "ydot", "x", cwd=ROOT, cache=cache)
     assert r.returncode == 0, r.stderr
     names = {Path(p).name for p in r.stdout.split()}
     assert names == {"basins.npz", "basins.json", "basins.png"}
+    assert min(png_size(out / "basins.png")) > 0
     assert load_header(out / "covering")["meta"]["domain_choice"] == "example"
 
 
@@ -245,7 +253,7 @@ def test_deeper_covering_tightens_containment_and_identity():
     f = da.box_map(model)
     pts = MonteCarlo(32)
     boxes = vj.relative_attractor(f, da.drill_grid(), 18, pts, progress=False)
-    orbit = vj.simulate(model, [0.0, 1e-3, 0.0, -1e-3], t_end=3.0)
+    orbit = vj.simulate(model, SEED_Z0, t_end=3.0)
     states = orbit.states[100:]
     assert (~boxes.contains(states)).sum() <= 0.005 * len(states)
     T = vj.transition_matrix(f, boxes, pts, progress=False)

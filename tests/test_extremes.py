@@ -12,13 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import reference as R
-from helpers import compare_to_reference
+from helpers import SEED_Z0, compare_to_reference
 
 import vibrojax as vj
 from vibrojax import Status
 from vibrojax.simulate import simulate
-
-SEED_Z0 = [0.0, 1e-3, 0.0, -1e-3]
 
 
 def _check_orbit(model, z0, n, n_ref=60, t_end=None):
@@ -88,9 +86,9 @@ def test_pinch_outcomes_match_reference():
             np.testing.assert_allclose(imp, rimp, rtol=1e-10)
             np.testing.assert_allclose(eng, reng, rtol=1e-8)
     # physics.md: 10 sub-impacts at μ = 10, 38 at μ = 50 (both kinds; n counts deflector ones)
-    assert int(vj.pinch_outcome(10.0, 0.9, 0.7, 0.0, -1.0)[4]) * 2 == 10
-    assert int(vj.pinch_outcome(50.0, 0.9, 0.7, 0.0, -1.0)[4]) * 2 == 38
-    assert not bool(vj.pinch_outcome(200.0, 0.9, 0.7, 0.0, -1.0)[5])
+    assert int(vj.pinch_outcome(10.0, 0.9, 0.7, 0.0, -1.0).hits) * 2 == 10
+    assert int(vj.pinch_outcome(50.0, 0.9, 0.7, 0.0, -1.0).hits) * 2 == 38
+    assert not bool(vj.pinch_outcome(200.0, 0.9, 0.7, 0.0, -1.0).separated)
 
 
 def test_u0_to_zero():
@@ -99,6 +97,19 @@ def test_u0_to_zero():
     orb = simulate(vj.FreeMassDrill(u0=0.0), SEED_Z0, n=500)
     assert orb.status[-1] == Status.STUCK
     assert np.all(np.isfinite(orb.states))
+    # it ends at rest: ball on the deflector, tip (x - u0 cos phi = x) on the ball
+    np.testing.assert_array_equal(orb.states[-1, 1:], 0.0)
+    # the momentum identity on every leg (physics.md), per unit ball mass
+    mu, g, a = 200.0, 9.81, 10.0
+    Z, T = orb.states, np.asarray(orb.info.flight_time)
+    rhs = ((1 + mu) * g + mu * a) * T + (Z[1:, 3] + mu * Z[1:, 2]) - (Z[:-1, 3] + mu * Z[:-1, 2])
+    imp = np.asarray(orb.info.deflector_impulse)
+    np.testing.assert_allclose(imp, rhs, rtol=1e-9, atol=1e-10 * np.abs(imp).max())
+    # nothing drives it: the energy delivered to the deflector is at most the initial energy
+    # (kinetic, gravity and the preload's work down to x = 0), the rest lost at the plunger
+    x0, yd0 = SEED_Z0[1], SEED_Z0[3]
+    E0 = 0.5 * yd0**2 + ((1 + mu) * g + mu * a) * x0
+    assert 0.0 < np.asarray(orb.info.deflector_energy).sum() <= E0
     _zn, info = vj.impact_map(vj.FreeMassDrill(u0=0.0), jnp.asarray(orb.states[-1:]))
     assert int(info.status[0]) == Status.STUCK and float(info.flight_time[0]) == 0.0
 

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import mpmath
 import numpy as np
 import pytest
+from helpers import henon
 from jax import lax
 
 from vibrojax.interval import (
@@ -26,10 +27,6 @@ from vibrojax.interval import (
 
 iv = mpmath.iv
 MP_PREC = 200
-
-
-def henon(z):
-    return jnp.stack([1 - 1.4 * z[0] ** 2 + z[1], 0.3 * z[0]])
 
 
 def leslie(z):

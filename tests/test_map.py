@@ -4,13 +4,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import SEED_Z0
 
 import vibrojax as vj
 from vibrojax import Status
-from vibrojax.bench import attractor_region_states
+from vibrojax.drill_analysis import attractor_region_states
 from vibrojax.simulate import reconstruct, simulate
-
-SEED_Z0 = np.array([0.0, 1e-3, 0.0, -1e-3])
 
 
 @pytest.fixture(scope="module")
@@ -163,7 +162,7 @@ def test_absolute_time_does_not_degrade_accuracy(model):
     t0 = 1000.0 + 3.7e-6
     ph0 = phase_of_time(model, t0)
     np.testing.assert_allclose(ph0, np.mod(2 * np.pi * 20e3 * 3.7e-6, 2 * np.pi), atol=1e-9)
-    z = SEED_Z0.copy()
+    z = np.array(SEED_Z0)
     z[0] = ph0
     a = simulate(model, z, t0=0.0, n=50)
     b = simulate(model, z, t0=t0, n=50)

@@ -5,13 +5,14 @@ import math
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import SEED_Z0
 
 import vibrojax as vj
 from vibrojax import drill_analysis as da
 from vibrojax import measures as M
 from vibrojax.boxes import BoxGrid, BoxSet, MonteCarlo
 
-SEED_STATE = np.array([0.0, 1e-3, 0.0, -1e-3])
+SEED_STATE = np.array(SEED_Z0)  # an array: the batch functions take (..., 4)
 
 
 def _states(model, n, seed=0):

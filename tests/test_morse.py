@@ -7,6 +7,7 @@ import matplotlib
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from helpers import UNIT, logistic, tent
 
 import vibrojax
 from vibrojax.boxes import QuasiMonteCarlo, UniformGrid
@@ -14,7 +15,6 @@ from vibrojax.morse import MorseGraph, morse_graph
 
 matplotlib.use("Agg")
 
-UNIT = vibrojax.BoxGrid([0.0], [1.0])
 METHODS = ("auto", "sweep", "bfs")
 
 
@@ -289,7 +289,6 @@ def test_tent_map_escape_is_one_third():
     # open tent map of slope 3 on [0, 1]: mass 2/3 stays per step (escape rate log 3/2);
     # with 6 evenly spaced test points per dyadic box the Ulam matrix is exact and has
     # the uniform left eigenvector with eigenvalue 2/3; the saddle's Morse set is large
-    tent = lambda x: 3.0 * jnp.minimum(x, 1.0 - x)
     boxes = vibrojax.BoxSet.full(UNIT, 12)
     T = vibrojax.transition_matrix(tent, boxes, UniformGrid(6), progress=False)
     M = morse_graph(T)
@@ -438,8 +437,7 @@ def test_timing_large_graphs():
     # plot_sets on one Morse set of 131072 boxes (product of two logistic maps)
     grid2 = vibrojax.BoxGrid([0.0, 0.0], [1.0, 1.0])
     boxes2 = vibrojax.BoxSet.full(grid2, 17)
-    T2 = vibrojax.transition_matrix(lambda z: 4.0 * z * (1.0 - z), boxes2, UniformGrid(4),
-                                    progress=False)
+    T2 = vibrojax.transition_matrix(logistic, boxes2, UniformGrid(4), progress=False)
     M2 = morse_graph(T2)
     # one closed set (every box keeps its mass in the unit square)
     assert len(M2) == 1 and M2.sets[0].size > len(boxes2) // 2 and M2.escape[0] == 0.0

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import reference as R
-from helpers import compare_to_reference
+from helpers import SEED_Z0, compare_to_reference
 
 import vibrojax as vj
 from vibrojax import Status
@@ -28,7 +28,6 @@ from vibrojax.models.free_mass import (
 )
 from vibrojax.simulate import simulate
 
-SEED_Z0 = [0.0, 1e-3, 0.0, -1e-3]
 U0, F, G, PRE = 10e-6, 20e3, 9.81, 10.0
 OMEGA = 2 * math.pi * F
 ELL = U0 + (G + PRE) / OMEGA**2  # the map's length unit (docs/contact_rules.md)

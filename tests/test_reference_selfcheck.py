@@ -15,10 +15,10 @@ from mpmath import mp, mpf
 
 sys.path.insert(0, os.path.dirname(__file__))
 import reference as R
+from helpers import SEED_Z0
 
 P = {"u0": 10e-6, "frequency": 20e3, "mass_ratio": 200.0, "alpha1": 0.9, "alpha2": 0.7,
      "preload": 10.0, "gravity": 9.81}
-SEED_Z0 = (0.0, 1e-3, 0.0, -1e-3)
 N_ORBIT = 2000          # covers the chaotic transient (~1430 steps) and ~570 hops
 
 
@@ -74,6 +74,36 @@ def _check_result_sane(res):
 # --------------------------------------------------------------------------------------
 # pinch
 # --------------------------------------------------------------------------------------
+def _explicit_pinch(mu, a1, a2, cap=200000):
+    """The sequential pinch from (v, q) = (0, -1) (ball at rest, plunger arriving at unit
+    speed) by the two impact laws applied in turn, written out here (physics.md, "The
+    pinch"); mpmath at the caller's precision. Per unit ball mass, with v, q the ball's and
+    the plunger's velocities: a plunger-ball sub-impact conserves v + mu q and reverses the
+    relative velocity r = q - v by -a1, losing mu/(1 + mu) (1 - a1^2) r^2/2; a deflector one
+    sends v to -a2 v and delivers (1 - a2^2) v^2/2 to the deflector. Returns (v, q, energy
+    delivered Ed, plunger-ball loss Ep, sub-impacts n)."""
+    mu, a1, a2 = mpf(mu), mpf(a1), mpf(a2)  # the float values, as the reference takes them
+    v, q = mpf(0), mpf(-1)
+    Ed = Ep = mpf(0)
+    n = 0
+    for _ in range(cap):
+        if q - v < 0:
+            r = q - v
+            Ep += mu / (1 + mu) * (1 - a1 ** 2) * r * r / 2
+            Pm = v + mu * q
+            v = (Pm + mu * a1 * r) / (1 + mu)
+            q = v - a1 * r
+        elif v < 0:
+            Ed += (1 - a2 ** 2) * v * v / 2
+            v = -a2 * v
+        else:
+            break
+        n += 1
+        if abs(v) < 1e-36 and abs(q) < 1e-36:
+            break
+    return v, q, Ed, Ep, n
+
+
 @pytest.mark.parametrize("mu,n_expected", [(10.0, 10), (50.0, 38)])
 def test_pinch_counts_separating(mu, n_expected):
     v, q, J, E, n, sep = R.pinch_outcome(mu, 0.9, 0.7)
@@ -84,7 +114,14 @@ def test_pinch_counts_separating(mu, n_expected):
     # momentum: impulse = final momentum - initial momentum (v0 + mu q0 = -mu)
     with mp.workdps(40):
         assert abs(J - ((v + mu * q) - (0 - mu))) < mpf("1e-30") * mu
-    assert E > 0
+        # the same sequence written out: same count, end state and delivered energy, and
+        # energy balance: delivered + lost at the plunger + kinetic energy left = mu/2
+        ve, qe, Ed, Ep, ne = _explicit_pinch(mu, 0.9, 0.7)
+        assert ne == n_expected
+        assert abs(ve - v) < mpf("1e-30") and abs(qe - q) < mpf("1e-30")
+        assert abs(E - Ed) < mpf("1e-28") * mu
+        assert abs(Ed + Ep + (v * v + mu * q * q) / 2 - mu / 2) < mpf("1e-28") * mu
+        assert 0 < E < mu / 2
 
 
 def test_pinch_mu200_never_separates_and_tail_checks():
@@ -104,24 +141,9 @@ def test_pinch_energy_balance_explicit():
     """Energy delivered to the deflector + energy lost in plunger-ball sub-impacts equals
     the initial kinetic energy 1/2 mu q0^2 (non-separating case)."""
     with mp.workdps(40):
-        mu, a1, a2 = mpf(200), mpf(0.9), mpf(0.7)   # the float values, as the reference
-        v, q = mpf(0), mpf(-1)
-        Ed = Ep = mpf(0)
-        for _ in range(200000):
-            if q - v < 0:
-                r = q - v
-                Ep += mu / (1 + mu) * (1 - a1 ** 2) * r * r / 2
-                Pm = v + mu * q
-                v = (Pm + mu * a1 * r) / (1 + mu)
-                q = v - a1 * r
-            elif v < 0:
-                Ed += (1 - a2 ** 2) * v * v / 2
-                v = -a2 * v
-            else:
-                break
-            if abs(v) < 1e-36 and abs(q) < 1e-36:
-                break
-        E_ref = R.pinch_outcome(200.0, float(a1), float(a2))[3]
+        mu = mpf(200)
+        _v, _q, Ed, Ep, _n = _explicit_pinch(200.0, 0.9, 0.7)
+        E_ref = R.pinch_outcome(200.0, 0.9, 0.7)[3]
         assert abs(Ed - E_ref) < mpf("1e-28")
         assert abs(Ed + Ep - mu / 2) < mpf("1e-28")
 

@@ -3,26 +3,11 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import HENON_GRID, UNIT, henon, henon_batched, henon_orbit
 
 from vibrojax.boxes import BoxGrid, BoxSet, MonteCarlo, QuasiMonteCarlo
-from vibrojax.io import load_boxes, load_header, save_boxes
-from vibrojax.setoriented import BoxMap, relative_attractor, unstable_set
-
-HENON_GRID = BoxGrid([-1.5, -0.4], [1.5, 0.4])
-
-
-def henon(z):
-    return jnp.stack([1.0 - 1.4 * z[0] ** 2 + z[1], 0.3 * z[0]])
-
-
-def henon_orbit(n: int, transient: int = 1000) -> np.ndarray:
-    z = np.array([0.1, 0.1])
-    out = np.empty((n, 2))
-    for i in range(transient + n):
-        z = np.array([1.0 - 1.4 * z[0] ** 2 + z[1], 0.3 * z[0]])
-        if i >= transient:
-            out[i - transient] = z
-    return out
+from vibrojax.io import checkpointed_attractor, load_boxes, load_header, save_boxes
+from vibrojax.setoriented import BoxMap, Map, relative_attractor, unstable_set
 
 
 def test_henon_covering_contains_long_orbit():
@@ -113,8 +98,7 @@ def test_nonfinite_and_outside_images_are_dropped():
             x < 0.25, jnp.nan, jnp.where(x < 0.5, jnp.inf, jnp.where(x < 0.75, x + 5.0, x))
         )
 
-    grid = BoxGrid([0.0], [1.0])
-    boxes = relative_attractor(f, grid, 6, 4, progress=False)
+    boxes = relative_attractor(f, UNIT, 6, 4, progress=False)
     np.testing.assert_allclose(boxes.centers()[:, 0], (np.arange(48, 64) + 0.5) / 64)
 
 
@@ -122,34 +106,54 @@ def test_resume_from_checkpoint_gives_identical_boxes(tmp_path):
     ck = tmp_path / "ck"
     pts = MonteCarlo(30, seed=4)
     straight = relative_attractor(henon, HENON_GRID, 10, pts, progress=False, chunk=3000)
-    first = relative_attractor(henon, HENON_GRID, 6, pts, checkpoint=ck, progress=False)
+    first = checkpointed_attractor(ck, henon, HENON_GRID, 6, pts, progress=False)
     assert load_boxes(ck) == first and load_header(ck)["depth"] == 6
-    resumed = relative_attractor(henon, HENON_GRID, 10, pts, checkpoint=ck, progress=False)
+    resumed = checkpointed_attractor(ck, henon, HENON_GRID, 10, pts, progress=False)
     assert resumed == straight
     assert load_boxes(ck) == straight
     # the run really starts from the file: a tampered checkpoint changes the result
     header = load_header(ck)
     six = relative_attractor(henon, HENON_GRID, 6, pts, progress=False)
     save_boxes(ck, six.select(np.arange(len(six)) % 2 == 0), header["meta"], points=pts)
-    tampered = relative_attractor(henon, HENON_GRID, 10, pts, checkpoint=ck, progress=False)
+    tampered = checkpointed_attractor(ck, henon, HENON_GRID, 10, pts, progress=False)
     assert len(tampered) < len(straight) and len(tampered - straight) == 0
 
 
 def test_stale_checkpoints_are_refused(tmp_path):
     ck = tmp_path / "ck"
-    relative_attractor(henon, HENON_GRID, 5, 10, checkpoint=ck, progress=False)
+    checkpointed_attractor(ck, henon, HENON_GRID, 5, 10, progress=False)
     with pytest.raises(ValueError, match="test points"):
-        relative_attractor(henon, HENON_GRID, 7, 11, checkpoint=ck, progress=False)
+        checkpointed_attractor(ck, henon, HENON_GRID, 7, 11, progress=False)
     with pytest.raises(ValueError, match="domain"):
-        relative_attractor(henon, BoxGrid([-2, -1], [2, 1]), 7, 10, checkpoint=ck, progress=False)
+        checkpointed_attractor(ck, henon, BoxGrid([-2, -1], [2, 1]), 7, 10, progress=False)
     with pytest.raises(ValueError, match="different box collection"):
         start = BoxSet.full(HENON_GRID, 2)
-        relative_attractor(henon, HENON_GRID, 7, 10, start=start, checkpoint=ck, progress=False)
+        checkpointed_attractor(ck, henon, HENON_GRID, 7, 10, start=start, progress=False)
     with pytest.raises(ValueError, match="beyond the requested"):
-        relative_attractor(henon, HENON_GRID, 4, 10, checkpoint=ck, progress=False)
+        checkpointed_attractor(ck, henon, HENON_GRID, 4, 10, progress=False)
     save_boxes(tmp_path / "other", BoxSet.full(HENON_GRID, 3), points=MonteCarlo(10))
     with pytest.raises(ValueError, match="not written by relative_attractor"):
-        relative_attractor(henon, HENON_GRID, 7, 10, checkpoint=tmp_path / "other")
+        checkpointed_attractor(tmp_path / "other", henon, HENON_GRID, 7, 10)
+
+
+def test_map_options_are_checked():
+    with pytest.raises(ValueError, match="fn must be callable"):
+        Map(3)
+    with pytest.raises(ValueError, match="batched must be a bool"):
+        Map(henon, batched=1)
+    with pytest.raises(ValueError, match="admissible must be callable"):
+        Map(henon, admissible=True)
+    with pytest.raises(ValueError, match="observables must be a tuple of names"):
+        Map(henon, observables="x")
+    with pytest.raises(ValueError, match="oversample"):
+        Map(henon, oversample=0)
+    with pytest.raises(ValueError, match="expected a Map or a callable"):
+        BoxMap("henon", HENON_GRID, 4)
+    # equal maps are one kernel-cache key; a plain callable is a point map
+    assert Map(henon) == Map(henon) and hash(Map(henon)) == hash(Map(henon))
+    assert BoxMap(henon, HENON_GRID, 4).f == Map(henon)
+    with pytest.raises(ValueError, match="observables .* must return"):
+        BoxMap(Map(henon, observables=("x",)), HENON_GRID, 4)
 
 
 def test_invalid_arguments():
@@ -160,17 +164,9 @@ def test_invalid_arguments():
     with pytest.raises(ValueError, match="beyond the requested"):
         relative_attractor(henon, HENON_GRID, 2, 4, start=BoxSet.full(HENON_GRID, 3))
     with pytest.raises(ValueError, match="start must be"):
-        relative_attractor(henon, HENON_GRID, 4, 4, start=BoxSet.full(BoxGrid([0], [1]), 1))
+        relative_attractor(henon, HENON_GRID, 4, 4, start=BoxSet.full(UNIT, 1))
     with pytest.raises(ValueError, match="seed_boxes"):
         unstable_set(henon, HENON_GRID, 6, BoxSet.full(HENON_GRID, 5), 4)
-
-
-def henon_batched(z):
-    """The Henon map on a batch ``(B, 2)``: the engine calls it without vmap."""
-    return jnp.stack([1.0 - 1.4 * z[:, 0] ** 2 + z[:, 1], 0.3 * z[:, 0]], axis=-1)
-
-
-henon_batched.batched = True
 
 
 def test_batched_map_gives_the_same_boxes_as_the_point_map():
@@ -186,11 +182,11 @@ def test_batched_map_gives_the_same_boxes_as_the_point_map():
     # the batched map really gets (B, n) chunks, and small collections smaller batches
     shapes = []
 
-    def spy(z):
+    def spy_rows(z):
         shapes.append(z.shape)
         return henon_batched(z)
 
-    spy.batched = True
+    spy = Map(spy_rows, batched=True)
     bm = BoxMap(spy, HENON_GRID, pts, chunk=24 * 64 * 1024)
     assert bm.batched and bm.batch == 65536
     assert bm.batch_for(5) == 1024 and bm.batch_for(1025) == 8192 and bm.batch_for(8193) == 65536
@@ -200,9 +196,6 @@ def test_batched_map_gives_the_same_boxes_as_the_point_map():
 
 
 def test_batched_map_shape_is_checked():
-    def bad(z):
-        return z[:, :1]
-
-    bad.batched = True
+    bad = Map(lambda z: z[:, :1], batched=True)
     with pytest.raises(ValueError, match="batched map must map shape"):
         BoxMap(bad, HENON_GRID, 4)

@@ -7,6 +7,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+from helpers import HENON_GRID
 
 SCRIPT = textwrap.dedent(
     """
@@ -15,7 +16,7 @@ SCRIPT = textwrap.dedent(
     import jax.numpy as jnp
     import numpy as np
     from vibrojax.boxes import BoxGrid, MonteCarlo
-    from vibrojax.setoriented import BoxMap, relative_attractor
+    from vibrojax.setoriented import BoxMap, Map, relative_attractor
     from vibrojax.transfer import transition_matrix
 
     def henon(z):
@@ -37,8 +38,7 @@ SCRIPT = textwrap.dedent(
         y = jnp.stack([1.0 - 1.4 * z[:, 0] ** 2 + z[:, 1], 0.3 * z[:, 0]], axis=-1)
         return y, z[:, :1] ** 2
 
-    hb.batched, hb.observables = True, ("x2",)
-    hb.admissible = lambda z: z[:, 1] > -0.3
+    hb = Map(hb, batched=True, observables=("x2",), admissible=lambda z: z[:, 1] > -0.3)
     bb = relative_attractor(hb, grid, 11, pts, progress=False, chunk=chunk)
     U = transition_matrix(hb, bb, pts, progress=False, chunk=chunk)
     u = U.counts.tocoo()
@@ -70,6 +70,18 @@ def test_one_and_two_devices_agree(tmp_path):
     one = run(tmp_path, 1)
     two = run(tmp_path, 2)
     assert one["keys"].size > 100 and one["data"].sum() > 0.95 * 20 * one["keys"].size
-    assert one["bkeys"].size > 100 and np.isfinite(one["bx2"]).mean() > 0.8
+    assert one["bkeys"].size > 100
+    # x2 is the mean of x^2 over a box's admissible test points (y > -0.3): NaN where the
+    # box has none (y <= -0.3; -0.3 is a box edge), else between min and max of x^2 there
+    w = HENON_GRID.width(11)
+    lo = HENON_GRID.lower + HENON_GRID.unravel(one["bkeys"], 11) * w
+    hi = lo + w
+    x2 = one["bx2"]
+    none = hi[:, 1] <= -0.3 + 1e-9
+    assert none.any() and (~none).any()
+    assert np.isnan(x2[none]).all() and np.isfinite(x2[~none]).all()
+    a, b = lo[~none, 0], hi[~none, 0]
+    least = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(a * a, b * b))
+    assert np.all(x2[~none] >= least - 1e-12) and np.all(x2[~none] <= np.maximum(a * a, b * b))
     for k in one:
         np.testing.assert_array_equal(one[k], two[k], err_msg=k)

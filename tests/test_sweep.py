@@ -59,7 +59,9 @@ def test_classify_orbits_finds_periods_regimes_and_wraps_the_phase():
     cycle = np.array([[2 * np.pi - 1e-12, 1e-3, 0.1, -1.0], [1.0, 2e-3, 0.2, -2.0],
                       [3.0, 3e-3, -0.1, -0.5]])
     per3 = np.stack([cycle[k % 3] for k in range(K)])
-    per3[::3, 0] = 1e-12  # the same phase across 2π: must count as a recurrence
+    # every other return of the first state lies just across 2π (phase 1e-12 instead of
+    # 2π − 1e-12): the same phase, so still a period-3 recurrence
+    per3[::6, 0] = 1e-12
     rand = np.stack([rng.uniform(0, 2 * np.pi, K), rng.uniform(0, 5e-3, K),
                      rng.uniform(-1, 1, K), rng.uniform(-3, 0, K)], -1)
     states = np.stack([per3, rand, rand, per3, rand])

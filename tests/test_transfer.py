@@ -1,10 +1,15 @@
 """Ulam matrices, invariant measures, attractors, basins and escape."""
 
+import time
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from helpers import HENON_GRID, UNIT, henon, henon_orbit, logistic, tent
 
+import vibrojax as vj
 from vibrojax.boxes import BoxGrid, BoxSet, MonteCarlo, QuasiMonteCarlo, UniformGrid
 from vibrojax.io import load_transfer, save_transfer
 from vibrojax.setoriented import relative_attractor
@@ -21,12 +26,6 @@ from vibrojax.transfer import (
     pipeline_throughput,
     transition_matrix,
 )
-
-UNIT = BoxGrid([0.0], [1.0])
-
-
-def logistic(x):
-    return 4.0 * x * (1.0 - x)
 
 
 def test_logistic_invariant_density_converges():
@@ -114,9 +113,6 @@ def test_escaped_mass_is_absorbed_nowhere():
 def test_tent_map_escape_rate():
     # slope-3 tent map: the middle third leaves [0, 1] at every step, survival (2/3)^t,
     # and the conditionally invariant density is uniform
-    def tent(x):
-        return jnp.where(x < 0.5, 3.0 * x, 3.0 * (1.0 - x))
-
     boxes = BoxSet.full(UNIT, 10)
     T = transition_matrix(tent, boxes, QuasiMonteCarlo(512), progress=False)
     assert attractors(T) == []
@@ -129,29 +125,19 @@ def test_tent_map_escape_rate():
         invariant_measure(T)  # no closed class: all mass leaves in the end
 
 
-def henon(z):
-    return jnp.stack([1.0 - 1.4 * z[0] ** 2 + z[1], 0.3 * z[0]])
-
-
 def test_henon_ulam_measure_approaches_orbit_statistics():
     # natural measure from orbits: 200 orbits of 2000 steps after a 1000-step transient
     rng = np.random.default_rng(1)
     x, y = rng.uniform(-0.1, 0.1, 200), rng.uniform(-0.1, 0.1, 200)
-    orbit = []
-    for i in range(3000):
-        x, y = 1.0 - 1.4 * x**2 + y, 0.3 * x
-        if i >= 1000:
-            orbit.append(np.stack([x, y], 1))
-    orbit = np.concatenate(orbit)
-    grid = BoxGrid([-1.5, -0.4], [1.5, 0.4])
+    orbit = henon_orbit(2000, 1000, np.stack([x, y], 1)).reshape(-1, 2)
 
     def coarse_keys(x):  # the depth-8 boxes (64 x 64 grid) holding the points
-        return np.asarray(grid.key(jnp.asarray(x), 8))
+        return np.asarray(HENON_GRID.key(jnp.asarray(x), 8))
 
     boxes, errors = None, []
     for depth in (12, 16):
         boxes = relative_attractor(
-            henon, grid, depth, QuasiMonteCarlo(128), start=boxes, progress=False
+            henon, HENON_GRID, depth, QuasiMonteCarlo(128), start=boxes, progress=False
         )
         T = transition_matrix(henon, boxes, QuasiMonteCarlo(256), progress=False)
         # a covering made with test points leaks a little: no exactly closed class, but
@@ -208,11 +194,30 @@ def test_transfer_round_trip_and_validation(tmp_path):
         basins(T, [np.array([0, 1]), np.array([1])])
 
 
-def test_pipeline_throughput_reports_rates():
+THROUGHPUT_KEYS = {"pipeline_points_per_s", "map_points_per_s", "ratio", "n_points", "n_boxes",
+                   "points_per_box", "boxes_per_call", "n_devices", "batched"}
+
+
+def _check_throughput(f, batched):
+    """pipeline_throughput on 256 boxes x 64 points: the counts it reports, ratio = pipeline
+    / map, and rates that fit the wall time: each of the 3 timed runs of the pipeline and
+    of the bare map took n_points / rate at least, all inside the call (no assertion on
+    which is faster: tests do not compare wall-clock times)."""
     boxes = BoxSet.full(UNIT, 8)
-    r = pipeline_throughput(logistic, boxes, 64, repeats=1)
-    assert r["n_points"] == 256 * 64
-    assert r["pipeline_points_per_s"] > 0 and r["map_points_per_s"] > 0
+    t0 = time.perf_counter()
+    r = pipeline_throughput(f, boxes, 64, repeats=3)
+    wall = time.perf_counter() - t0
+    assert set(r) == THROUGHPUT_KEYS
+    assert (r["n_points"], r["n_boxes"], r["points_per_box"]) == (256 * 64, 256, 64)
+    assert r["n_devices"] == jax.device_count() and r["batched"] == float(batched)
+    pipe, raw = r["pipeline_points_per_s"], r["map_points_per_s"]
+    assert np.isfinite(pipe) and np.isfinite(raw)
+    assert r["ratio"] == pytest.approx(pipe / raw, rel=1e-12)
+    assert 3 * (r["n_points"] / pipe + r["n_points"] / raw) <= wall
+
+
+def test_pipeline_throughput_reports_rates():
+    _check_throughput(logistic, batched=False)
 
 
 def _half_line(x):
@@ -221,19 +226,14 @@ def _half_line(x):
 
 
 def test_admissible_points_are_drawn_and_counted_inside_the_state_space():
-    import jax
-
     from vibrojax.boxes import device_key_dtype
     from vibrojax.setoriented import map_test_points
 
-    def f(z):
-        return _half_line(z)
-
-    f.batched = True
+    f = vj.Map(_half_line, batched=True)
     boxes = BoxSet.full(UNIT, 4)  # box 0 = [0, 1/16) outside, box 1 = [1/16, 1/8) cut
     plain = transition_matrix(f, boxes, MonteCarlo(40), progress=False)
     assert plain.escape[0] == 1.0 and 0.3 < plain.escape[1] < 0.9
-    f.admissible = lambda z: z[:, 0] >= 0.1
+    f = vj.Map(_half_line, batched=True, admissible=lambda z: z[:, 0] >= 0.1)
     T = transition_matrix(f, boxes, MonteCarlo(40), progress=False)
     np.testing.assert_array_equal(T.n_points, 40)  # box 0: nominal count, no image
     assert T.escape[0] == 1.0 and np.all(T.escape[1:] == 0.0)
@@ -252,13 +252,12 @@ def test_admissible_points_are_drawn_and_counted_inside_the_state_space():
 
 
 def test_observables_are_averaged_per_box():
-    def f(z):
+    def with_values(z):
         y = _half_line(z)
         return y, jnp.concatenate([z, jnp.ones_like(z)], axis=1)
 
-    f.batched = True
-    f.admissible = lambda z: z[:, 0] >= 0.1
-    f.observables = ("x", "one")
+    f = vj.Map(with_values, batched=True, admissible=lambda z: z[:, 0] >= 0.1,
+               observables=("x", "one"))
     boxes = BoxSet.full(UNIT, 5)
     T = transition_matrix(f, boxes, QuasiMonteCarlo(64), progress=False)
     c = boxes.centers()[:, 0]
@@ -272,10 +271,7 @@ def test_observables_are_averaged_per_box():
 
 
 def test_observables_survive_save_and_load(tmp_path):
-    def f(z):
-        return 0.5 * z, z ** 2
-
-    f.observables = ("x2",)
+    f = vj.Map(lambda z: (0.5 * z, z ** 2), observables=("x2",))
     boxes = BoxSet.full(UNIT, 6)
     T = transition_matrix(f, boxes, UniformGrid(8), progress=False)
     save_transfer(tmp_path / "T", T)
@@ -286,9 +282,4 @@ def test_observables_survive_save_and_load(tmp_path):
 
 
 def test_pipeline_throughput_of_a_batched_map():
-    def f(z):
-        return 4.0 * z * (1.0 - z)
-
-    f.batched = True
-    r = pipeline_throughput(f, BoxSet.full(UNIT, 8), 64, repeats=1)
-    assert r["batched"] == 1.0 and r["n_points"] == 256 * 64 and r["ratio"] > 0
+    _check_throughput(vj.Map(logistic, batched=True), batched=True)

@@ -10,7 +10,7 @@ next state, impulse and energy.
 import math
 
 import numpy as np
-from helpers import compare_to_reference
+from helpers import SEED_Z0, compare_to_reference
 
 import vibrojax as vj
 from vibrojax import Status
@@ -23,7 +23,7 @@ OMEGA = 2 * math.pi * 20e3
 def _orbit_states(n_before=450, n_after=150, n_spread=400):
     """States of a long orbit from the seed's initial condition: the approach to the
     first landing (squeeze, pinch), the hops after it, and a spread over the rest."""
-    orb = simulate(MODEL, [0.0, 1e-3, 0.0, -1e-3], t_end=20.0)
+    orb = simulate(MODEL, SEED_Z0, t_end=20.0)
     landed = np.nonzero(orb.status == Status.LANDED)[0]
     j = int(landed[0]) if len(landed) else len(orb) - n_after
     near = np.arange(max(0, j - n_before), min(len(orb), j + n_after))

@@ -5,9 +5,7 @@ transfer operator or box graph -> attractors, Morse graph, basins, drilling meas
 See README.md and docs/contact_rules.md.
 """
 
-__version__ = "0.1.0"
-
-from . import classify, interval, maps, measures, morse, sweep, transient
+from . import classify, interval, io, maps, measures, morse, sweep, transient
 from .boxes import (
     Adaptive,
     BoxFaces,
@@ -32,13 +30,12 @@ from .models import (
     FreeMassDrill,
     ImpactInfo,
     Status,
-    drill_map,
     impact_map,
     pinch_outcome,
     simultaneous_pinch,
 )
 from .morse import MorseGraph, morse_graph
-from .setoriented import box_map, relative_attractor, unstable_set
+from .setoriented import Map, box_map, relative_attractor, unstable_set
 from .simulate import Orbit, phase_of_time, reconstruct, simulate
 from .transfer import (
     TransferOperator,
@@ -53,6 +50,7 @@ from .transfer import (
     transition_matrix,
 )
 from .transient import ensemble_lifetimes, lifetime_statistics
+from .version import __version__
 
 __all__ = [
     "PINCH_RULES",
@@ -62,6 +60,7 @@ __all__ = [
     "BoxSet",
     "FreeMassDrill",
     "ImpactInfo",
+    "Map",
     "MonteCarlo",
     "MorseGraph",
     "Orbit",
@@ -81,13 +80,13 @@ __all__ = [
     "classify_attractors",
     "conditionally_invariant_measure",
     "density",
-    "drill_map",
     "ensemble_lifetimes",
     "escape_rate",
     "find_period",
     "impact_map",
     "interval",
     "invariant_measure",
+    "io",
     "lifetime_statistics",
     "lyapunov_exponent",
     "lyapunov_spectrum",

@@ -60,6 +60,7 @@ Attractors from closed classes (:func:`merge_touching`, :func:`classify_attracto
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import math
@@ -83,7 +84,7 @@ from vibrojax.boxes import (
 )
 from vibrojax.boxes import touching_groups as box_touching_groups
 from vibrojax.models.free_mass import FreeMassDrill, Status, impact_map
-from vibrojax.setoriented import map_test_points
+from vibrojax.setoriented import Map, map_test_points
 from vibrojax.transfer import TransferOperator, invariant_measure
 
 __all__ = [
@@ -92,6 +93,7 @@ __all__ = [
     "AttractorClass",
     "DrillLyapunov",
     "DrillPeriodicOrbit",
+    "DrillPointMap",
     "Lyapunov",
     "PeriodicOrbit",
     "classify_attractors",
@@ -109,8 +111,6 @@ __all__ = [
     "touching_groups",
     "wrap",
 ]
-
-Map = Callable[[jax.Array], jax.Array]
 
 #: Kinds of attractor reported by :func:`classify_attractors`.
 KINDS = ("periodic", "chaotic", "artefact", "unresolved")
@@ -180,7 +180,7 @@ def _check_jacobian(jacobian: str) -> str:
     return jacobian
 
 
-def iterate(f: Map, z: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
+def iterate(f: Map | Callable, z: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
     """``(f^k(z), [z, f(z), …, f^{k−1}(z)])`` by ``lax.scan``; jittable and differentiable."""
 
     def body(x, _):
@@ -196,20 +196,19 @@ Step = Callable[[jax.Array], tuple[jax.Array, Any]]
 
 
 @functools.lru_cache(maxsize=64)
-def _plain_cached(f: Map) -> Step:
+def _plain_cached(f: Map | Callable) -> Step:
     def step(z):
         return f(z), ()
 
     return step
 
 
-def _plain(f: Map) -> Step:
+def _plain(f: Map | Callable) -> Step:
     """The step of a point map: the same object for the same ``f`` (so that the jitted
     kernels, which take it as a static argument, compile once per map); a map from
     :func:`drill_point_map` brings its own step."""
-    own = getattr(f, "step_with_info", None)
-    if own is not None:
-        return own
+    if isinstance(f, DrillPointMap):
+        return f.step
     try:
         return _plain_cached(f)
     except TypeError:  # an unhashable callable
@@ -345,7 +344,7 @@ def _newton(step: Step, z0: Any, period: int, periodic_dims, period_lengths, tol
 
 
 def periodic_orbit(
-    f: Map,
+    f: Map | Callable,
     z0: Any,
     period: int,
     *,
@@ -488,7 +487,7 @@ def _lyapunov(step: Step, z0, n, m, discard, periodic_dims, period_lengths, jaco
 
 
 def lyapunov_spectrum(
-    f: Map,
+    f: Map | Callable,
     z0: Any,
     n: int,
     *,
@@ -516,7 +515,7 @@ def lyapunov_spectrum(
                      fd_step, scale, blocks, "lyapunov_spectrum")[0]
 
 
-def lyapunov_exponent(f: Map, z0: Any, n: int, *, discard: int = 100,
+def lyapunov_exponent(f: Map | Callable, z0: Any, n: int, *, discard: int = 100,
                       periodic_dims: Sequence[int] = (), **kw: Any) -> Lyapunov:
     """The largest Lyapunov exponent per map step (:func:`lyapunov_spectrum` with ``m = 1``;
     read ``.largest``); keyword arguments as there."""
@@ -560,15 +559,28 @@ def _drill_step(model: FreeMassDrill, budget: int = 8, retry: tuple | None = Non
         return _drill_step_uncached(model, int(budget), retry)
 
 
-def drill_point_map(model: FreeMassDrill, *, budget: int = 8, retry: tuple | None = None) -> Map:
+@dataclasses.dataclass(frozen=True)
+class DrillPointMap(Map):
+    """The drill's point map (:func:`drill_point_map`) with its step and model.
+
+    ``step``: ``z -> (image, (status, flight time, deflector hits))``, the same trace as
+    the image, used by the orbit diagnostics; ``model``: the drill it maps.
+    """
+
+    step: Callable | None = None
+    model: FreeMassDrill | None = dataclasses.field(default=None, compare=False)
+
+
+def drill_point_map(model: FreeMassDrill, *, budget: int = 8, retry: tuple | None = None
+                    ) -> DrillPointMap:
     """The impact map (Eq. 27, phase form) as a point map ``(4,) -> (4,)`` in SI units.
 
     ``z -> impact_map(model, z[None])[0][0]``, with NaN where the step is BUDGET or
-    INVALID (as in ``drill_map``). Differentiable with ``jax.jacfwd`` (through the root
-    finder's iterations, see :func:`drill_periodic_orbit`). Attributes: ``admissible``
-    (batched predicate of the post-contact states, ``drill_analysis.admissible``),
-    ``step_with_info`` (``z -> (image, (status, flight time, deflector hits))``),
-    ``model``, ``periodic_dims = (0,)``, ``scale`` (:func:`drill_scale`).
+    INVALID (as in ``drill_analysis.box_map``). Differentiable with ``jax.jacfwd``
+    (through the root finder's iterations, see :func:`drill_periodic_orbit`). A
+    :class:`DrillPointMap` with ``admissible`` (the post-contact states,
+    ``drill_analysis.admissible``), ``step`` and ``model``; the phase (dimension 0) is
+    periodic and :func:`drill_scale` gives the state scale.
     """
     from vibrojax.drill_analysis import admissible
 
@@ -577,12 +589,7 @@ def drill_point_map(model: FreeMassDrill, *, budget: int = 8, retry: tuple | Non
     def f(z):
         return step(z)[0]
 
-    f.admissible = admissible(model)
-    f.step_with_info = step
-    f.model = model
-    f.periodic_dims = (0,)
-    f.scale = drill_scale(model)
-    return f
+    return DrillPointMap(f, admissible=admissible(model), step=step, model=model)
 
 
 class DrillPeriodicOrbit(NamedTuple):
@@ -783,7 +790,7 @@ class AttractorClass(NamedTuple):
     test_points: int  #: admissible test points behind the class's transitions
 
 
-def _probe_points(f: Map, T: TransferOperator, idx: np.ndarray, mu: np.ndarray,
+def _probe_points(f: Map | Callable, T: TransferOperator, idx: np.ndarray, mu: np.ndarray,
                   probes: int, points: PointStrategy) -> np.ndarray:
     """Up to ``probes`` admissible test points of the class's most visited boxes, taken
     round-robin over the boxes (the engine's own test points)."""

@@ -182,13 +182,11 @@ def _write_json(path: Path, data: dict[str, Any]) -> Path:
 
 
 def cmd_attractor(args: argparse.Namespace) -> list[Path]:
-    import jax
 
     from vibrojax import drill_analysis as da
     from vibrojax import plot as vplot
     from vibrojax.boxes import MonteCarlo
-    from vibrojax.io import save_boxes
-    from vibrojax.setoriented import relative_attractor
+    from vibrojax.io import checkpointed_attractor, save_boxes
 
     model = _model_from(args)
     domain, how = _parse_domain(args.domain, model)
@@ -205,8 +203,8 @@ def cmd_attractor(args: argparse.Namespace) -> list[Path]:
     # (JAX_COMPILATION_CACHE_DIR) the second command reuses this one's kernel
     f = da.box_map(model)
     t0 = time.perf_counter()
-    boxes = relative_attractor(f, grid, args.depth, points, checkpoint=checkpoint,
-                               progress=not args.no_progress, chunk=args.chunk)
+    boxes = checkpointed_attractor(checkpoint, f, grid, args.depth, points,
+                                   progress=not args.no_progress, chunk=args.chunk)
     seconds = time.perf_counter() - t0
     meta = {
         "algorithm": "relative_attractor",
@@ -221,7 +219,6 @@ def cmd_attractor(args: argparse.Namespace) -> list[Path]:
     written = [save_boxes(out / args.name, boxes, meta, points=points)]
     title = f"depth {boxes.depth}, {len(boxes)} boxes, {points.k} test points/box"
     written += vplot.drill_covering_figures(boxes, model, out / args.name, title=title)
-    del jax
     return written
 
 
@@ -263,7 +260,6 @@ def cmd_matrix(args: argparse.Namespace) -> list[Path]:
 
 
 def cmd_basins(args: argparse.Namespace) -> list[Path]:
-    import scipy.sparse as sp
 
     from vibrojax import drill_analysis as da
     from vibrojax import plot as vplot
@@ -314,7 +310,6 @@ def cmd_basins(args: argparse.Namespace) -> list[Path]:
     labels = da.LABELS if n == 4 else [f"z{i}" for i in range(n)]
     written.append(vplot.basin_figure(T.boxes, prob, frac, tuple(args.project), labels,
                                       stem.with_name(stem.name + ".png")))
-    del sp
     return written
 
 

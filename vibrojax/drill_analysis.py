@@ -3,11 +3,11 @@
 This module joins the impact map (:mod:`vibrojax.models.free_mass`) to the generic engine
 (:mod:`vibrojax.setoriented`, :mod:`vibrojax.transfer`):
 
-- :func:`box_map`: the impact map as a *batched* map on states ``z = (φ, x, ẋ, ẏ)``
-  (SI units, just after a ball–plunger contact) with the state-space constraint as
-  ``f.admissible`` (ball above the deflector, ``x − u0 cos φ ≥ 0``, and not moving into
-  the plunger, ``ẏ ≤ ẋ + u0Ω sin φ``) and the step's impulse, flight time, energy … as
-  ``f.observables``. With ``absorb_landing=True`` a step that ends in a plastic landing
+- :func:`box_map`: the impact map as a *batched* :class:`~vibrojax.setoriented.Map` on
+  states ``z = (φ, x, ẋ, ẏ)`` (SI units, just after a ball–plunger contact) with the
+  state-space constraint as ``admissible`` (ball above the deflector, ``x − u0 cos φ ≥ 0``,
+  and not moving into the plunger, ``ẏ ≤ ẋ + u0Ω sin φ``) and the step's impulse, flight
+  time, energy … as ``observables``. With ``absorb_landing=True`` a step that ends in a plastic landing
   of the oscillator on the resting ball (status LANDED or STUCK) counts as an escape:
   that is the transient (bouncing) dynamics, whose escape rate is the rate at which the
   ball comes to rest for good (physics.md, "What this does to the long run").
@@ -34,6 +34,7 @@ import numpy as np
 
 from vibrojax.boxes import BoxGrid
 from vibrojax.models.free_mass import FreeMassDrill, Status, impact_map
+from vibrojax.setoriented import Map
 from vibrojax.transfer import TransferOperator
 
 __all__ = [
@@ -42,6 +43,7 @@ __all__ = [
     "LABELS",
     "OBSERVABLES",
     "admissible",
+    "attractor_region_states",
     "box_map",
     "drill_grid",
     "drilling_rates",
@@ -144,7 +146,7 @@ def box_map(
     observables: bool = True,
     budget: int | None = None,
     retry: tuple | None = None,
-):
+) -> Map:
     """The impact map as a batched box map ``(B, 4) -> (B, 4)`` for the engine.
 
     Lanes the map cannot resolve (BUDGET) or that are not valid states (INVALID) map to
@@ -152,8 +154,8 @@ def box_map(
     plastic landing (LANDED, STUCK). With ``observables`` the map returns ``(images,
     values)``, values ``(B, 7)`` as named in :data:`OBSERVABLES` (NaN where the image is
     NaN). ``budget`` and ``retry`` go to :func:`impact_map` (default: its own).
-    Attributes: ``batched``, ``admissible``, ``observables``, ``model``,
-    ``absorb_landing``.
+    Returns a batched :class:`~vibrojax.setoriented.Map` with ``admissible``
+    (:func:`admissible`) and the observables.
     """
     bad_codes = [int(Status.BUDGET), int(Status.INVALID)]
     if absorb_landing:
@@ -169,12 +171,25 @@ def box_map(
             return images
         return images, jnp.where(bad[:, None], jnp.nan, _values(model, z, zn, info))
 
-    f.batched = True
-    f.admissible = admissible(model)
-    f.observables = OBSERVABLES if observables else ()
-    f.model = model
-    f.absorb_landing = absorb_landing
-    return f
+    return Map(f, batched=True, admissible=admissible(model),
+               observables=OBSERVABLES if observables else ())
+
+
+def attractor_region_states(n: int, seed: int = 0, model: FreeMassDrill | None = None
+                            ) -> np.ndarray:
+    """``n`` valid post-impact states ``(n, 4)`` spread over the region the seed's chaotic
+    set occupies (a fixed test and benchmark population): phase uniform, x in (0, 4 mm]
+    (at least 1 nm above the plunger), ẋ in ±0.3 m/s, the ball 0–3 m/s slower than the
+    plunger tip. NumPy, float64, reproducible from ``seed``."""
+    model = model or FreeMassDrill()
+    rng = np.random.default_rng(seed)
+    u0, w = float(model.u0), float(model.u0) * float(model.omega)
+    ph = rng.uniform(0, 2 * np.pi, n)
+    x = rng.uniform(0, 4e-3, n)
+    xd = rng.uniform(-0.3, 0.3, n)
+    yd = xd + w * np.sin(ph) - rng.uniform(0, 3, n)
+    x = np.maximum(x, u0 * np.cos(ph) + 1e-9)
+    return np.stack([ph, x, xd, yd], -1)
 
 
 def release_states(model: FreeMassDrill, phase: jax.Array) -> jax.Array:
@@ -208,11 +223,8 @@ def release_map(model: FreeMassDrill, *, budget: int | None = None, retry: tuple
         values = jnp.where(bad[:, None], jnp.nan, _values(model, z, zn, info))
         return jnp.where(bad, jnp.nan, zn[:, 0])[:, None], values
 
-    f.batched = True
-    f.admissible = lambda p: jnp.cos(p[:, 0]) >= threshold
-    f.observables = OBSERVABLES
-    f.model = model
-    return f
+    return Map(f, batched=True, admissible=lambda p: jnp.cos(p[:, 0]) >= threshold,
+               observables=OBSERVABLES)
 
 
 def impulse_identity(model: FreeMassDrill) -> float:

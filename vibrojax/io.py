@@ -16,23 +16,26 @@ matters for checkpoints).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from vibrojax.boxes import BoxGrid, BoxSet, PointStrategy, strategy_from_dict
-
-if TYPE_CHECKING:  # transfer imports setoriented, which imports this module
-    from vibrojax.transfer import TransferOperator
+from vibrojax.boxes import BoxGrid, BoxSet, Outer, PointStrategy, as_strategy, strategy_from_dict
+from vibrojax.setoriented import DEFAULT_CHUNK, Map, relative_attractor
+from vibrojax.transfer import TransferOperator
+from vibrojax.version import __version__
 
 __all__ = [
     "BOXES_FORMAT",
     "TRANSFER_FORMAT",
+    "checkpointed_attractor",
     "load_boxes",
     "load_header",
     "load_transfer",
@@ -55,12 +58,6 @@ def result_paths(path: PathLike) -> tuple[Path, Path]:
     return stem.with_name(stem.name + ".npz"), stem.with_name(stem.name + ".json")
 
 
-def _package_version() -> str:
-    import vibrojax  # lazily: vibrojax/__init__ may import this module
-
-    return str(getattr(vibrojax, "__version__", "0.1.0"))
-
-
 def _header(
     fmt: str, boxes: BoxSet, points: PointStrategy | None, meta: dict[str, Any] | None
 ) -> dict[str, Any]:
@@ -73,7 +70,7 @@ def _header(
         "depth": boxes.depth,
         "n_boxes": len(boxes),
         "points": None if points is None else points.to_dict(),
-        "vibrojax_version": _package_version(),
+        "vibrojax_version": __version__,
         "meta": meta or {},
     }
     try:
@@ -159,8 +156,6 @@ def load_boxes(path: PathLike) -> BoxSet:
 
 def save_transfer(path: PathLike, T: TransferOperator, meta: dict[str, Any] | None = None) -> Path:
     """Write a transfer operator (its boxes, raw counts and points per box)."""
-    from vibrojax.transfer import TransferOperator
-
     if not isinstance(T, TransferOperator):
         raise ValueError(f"expected a TransferOperator, got {type(T).__name__}")
     c = T.counts
@@ -183,8 +178,6 @@ def save_transfer(path: PathLike, T: TransferOperator, meta: dict[str, Any] | No
 
 def load_transfer(path: PathLike) -> TransferOperator:
     """Read a transfer operator written by :func:`save_transfer`."""
-    from vibrojax.transfer import TransferOperator
-
     header, arrays = _read(path, TRANSFER_FORMAT)
     npz = result_paths(path)[0]
     boxes = _boxes_from(header, arrays, npz)
@@ -201,3 +194,66 @@ def load_transfer(path: PathLike) -> TransferOperator:
         raise ValueError(f"{npz} lacks the entry {e}") from None
     points = None if header.get("points") is None else strategy_from_dict(header["points"])
     return TransferOperator(boxes, counts, n_points, points, obs, arrays.get("observed"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoint and resume: a wrapper around the subdivision steps
+# ---------------------------------------------------------------------------------------------
+def _fingerprint(boxes: BoxSet) -> str:
+    h = hashlib.sha256(boxes.keys.tobytes())
+    h.update(f"{boxes.depth}".encode())
+    return h.hexdigest()
+
+
+def _resume(path: PathLike, grid: BoxGrid, points: PointStrategy | Outer, start: BoxSet,
+            depth: int) -> BoxSet | None:
+    """The boxes of a compatible checkpoint, None if there is none; ValueError if stale."""
+    if not result_paths(path)[0].exists():
+        return None
+    header = load_header(path)
+    meta = header.get("meta", {})
+    saved = load_boxes(path)
+    problems = []
+    if meta.get("algorithm") != "relative_attractor":
+        problems.append("it was not written by relative_attractor")
+    if saved.grid != grid:
+        problems.append(f"its domain is {saved.grid!r}")
+    if header.get("points") != points.to_dict():
+        problems.append(f"its test points are {header.get('points')}")
+    if meta.get("start") != _fingerprint(start):
+        problems.append("it started from a different box collection")
+    if problems:
+        raise ValueError(f"checkpoint {path} does not belong to this run: " + "; ".join(problems))
+    if saved.depth > depth:
+        raise ValueError(f"checkpoint {path} is at depth {saved.depth}, beyond the requested {depth}")
+    return saved
+
+
+def checkpointed_attractor(
+    path: PathLike,
+    f: Map | Callable,
+    grid: BoxGrid,
+    depth: int,
+    points: int | PointStrategy | Outer,
+    *,
+    start: BoxSet | None = None,
+    progress: bool = True,
+    chunk: int = DEFAULT_CHUNK,
+) -> BoxSet:
+    """:func:`~vibrojax.setoriented.relative_attractor`, saved to ``path`` after every depth
+    step and resumed from there.
+
+    A later call with the same arguments (a larger ``depth`` allowed) starts from the last
+    completed step. Test points depend only on box key and depth, so the result equals that
+    of an uninterrupted run. A checkpoint of another domain, test-point strategy or start
+    raises ValueError (the map itself cannot be checked); so does one deeper than ``depth``.
+    """
+    first = BoxSet.full(grid, 0) if start is None else start
+    if not isinstance(first, BoxSet) or first.grid != grid:
+        raise ValueError("start must be a BoxSet on the given grid")
+    strategy = points if isinstance(points, Outer) else as_strategy(points)
+    meta = {"algorithm": "relative_attractor", "start": _fingerprint(first)}
+    resumed = _resume(path, grid, strategy, first, depth)
+    return relative_attractor(
+        f, grid, depth, points, start=first if resumed is None else resumed, progress=progress,
+        chunk=chunk, on_step=lambda boxes: save_boxes(path, boxes, meta, points=strategy))

@@ -184,7 +184,7 @@ def fig8(boxes: BoxSet, model, path: str | Path, *, weights: np.ndarray | None =
     return path
 
 
-def fig9(boxes: BoxSet, model, path: str | Path, *, weights: np.ndarray | None = None,
+def fig9(boxes: BoxSet, path: str | Path, *, weights: np.ndarray | None = None,
          title: str = "", colorbar_label: str = "") -> Path:
     """Seed Fig. 9: projected cells in ẏ–x–ẋ space (box centres of the projected cells), with
     the tilted plane ẏ = ẋ."""
@@ -221,7 +221,7 @@ def drill_covering_figures(boxes: BoxSet, model, stem: str | Path, *, title: str
     return [
         fig8(boxes, model, stem.with_name(stem.name + "_fig8.png"), weights=weights,
              title=f"{head}projection on ẏ–ẋ\n{title}", colorbar_label=label8),
-        fig9(boxes, model, stem.with_name(stem.name + "_fig9.png"), weights=weights,
+        fig9(boxes, stem.with_name(stem.name + "_fig9.png"), weights=weights,
              title=f"{head}projection into ẏ–x–ẋ\n{title}", colorbar_label=label9),
     ]
 

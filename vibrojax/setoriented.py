@@ -19,35 +19,34 @@ keys on the device and drops non-finite images and images outside the domain (ke
 
 Maps
 ----
-A *point map* takes one state ``(n,)`` to its image ``(n,)``; the engine vmaps it. A
-*batched map* carries the attribute ``f.batched = True`` and takes a chunk of states
-``(B, n)`` to their images ``(B, n)``; the engine calls it directly on each device's
-rows of a chunk. That matters for maps whose cost is uneven across lanes (the drill's
-impact map gathers its few slow lanes into retry tiers; under ``vmap`` every lane would
-pay the largest budget). For a map that treats rows independently both give the same
-images; a batched map that does not (the drill's retry tiers have a capacity per call)
-may give results that depend on the chunk and device layout, in the lanes beyond that
-capacity.
+The engine takes a :class:`Map`, which wraps the user's function with what the engine must
+know about it (a plain callable is taken as ``Map(f)``). ``Map(f)`` is a *point map*: ``f``
+takes one state ``(n,)`` to its image ``(n,)`` and the engine vmaps it. ``Map(f,
+batched=True)`` takes a chunk of states ``(B, n)`` to their images ``(B, n)``; the engine
+calls it directly on each device's rows of a chunk. That matters for maps whose cost is
+uneven across lanes (the drill's impact map gathers its few slow lanes into retry tiers;
+under ``vmap`` every lane would pay the largest budget). For a map that treats rows
+independently both give the same images; a batched map that does not (the drill's retry
+tiers have a capacity per call) may give results that depend on the chunk and device
+layout, in the lanes beyond that capacity.
 
-An optional ``f.admissible``, a batched predicate ``(B, n) -> (B,)`` bool, marks the
-states that belong to the state space (the drill: ball above the deflector, not moving
-into the plunger). Test points where it is false get the key ``INADMISSIBLE`` (``-2``):
-they have no image, and :func:`vibrojax.transfer.transition_matrix` does not count them
-among a box's test points, so boxes cut by the boundary of the state space do not look
-as if they lost mass. With Monte Carlo points a box's test points are drawn from its
-admissible part (``OVERSAMPLE``).
+``admissible``, a batched predicate ``(B, n) -> (B,)`` bool, marks the states that belong to
+the state space (the drill: ball above the deflector, not moving into the plunger). Test
+points where it is false get the key ``INADMISSIBLE`` (``-2``): they have no image, and
+:func:`vibrojax.transfer.transition_matrix` does not count them among a box's test points,
+so boxes cut by the boundary of the state space do not look as if they lost mass. With
+Monte Carlo points a box's test points are drawn from its admissible part (``oversample``).
 
-An optional ``f.observables``, a tuple of ``m`` names, says that ``f`` returns
-``(images, values)`` with ``values`` of shape ``(B, m)`` (``(m,)`` for a point map):
-quantities of each step computed with the image (for the drill: impulse, flight time).
-:func:`vibrojax.transfer.transition_matrix` then also returns their mean over each
-box's admissible test points with finite values, from the same map evaluations.
+``observables``, a tuple of ``m`` names, says that ``f`` returns ``(images, values)`` with
+``values`` of shape ``(B, m)`` (``(m,)`` for a point map): quantities of each step computed
+with the image (for the drill: impulse, flight time). :func:`vibrojax.transfer.transition_matrix`
+then also returns their mean over each box's admissible test points with finite values, from
+the same map evaluations.
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
+import dataclasses
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from functools import partial
@@ -70,19 +69,17 @@ from vibrojax.boxes import (
     device_key_dtype,
     unique_keys,
 )
-from vibrojax.io import load_boxes, load_header, result_paths, save_boxes
 
 __all__ = [
     "DEFAULT_CHUNK",
     "INADMISSIBLE",
     "BoxMap",
+    "Map",
     "OuterBoxMap",
     "box_map",
-    "is_batched",
     "lookup",
     "lookup_table",
     "map_test_points",
-    "observables_of",
     "rect_cells",
     "rect_runs",
     "relative_attractor",
@@ -93,11 +90,11 @@ __all__ = [
 #: Default number of test points evaluated per device call.
 DEFAULT_CHUNK = 2**18
 
-#: Key of a test point outside the state space (``f.admissible`` false); ``-1`` is an image
+#: Key of a test point outside the state space (``Map.admissible`` false); ``-1`` is an image
 #: outside the domain or non-finite.
 INADMISSIBLE = -2
-#: With ``f.admissible`` and Monte Carlo test points, each box's ``k`` test points are the
-#: first ``k`` admissible ones among ``OVERSAMPLE * k`` candidates (``f.oversample``
+#: With ``Map.admissible`` and Monte Carlo test points, each box's ``k`` test points are the
+#: first ``k`` admissible ones among ``OVERSAMPLE * k`` candidates (``Map.oversample``
 #: overrides it; see :func:`map_test_points`), so boxes cut by the boundary of the state
 #: space keep ``k`` points where their admissible part is not too thin.
 OVERSAMPLE = 8
@@ -107,28 +104,62 @@ OVERSAMPLE = 8
 BATCH_CLASSES = (64, 8)
 MIN_CLASS_POINTS = 2**14
 
-Map = Callable[[jax.Array], jax.Array]
+@dataclasses.dataclass(frozen=True)
+class Map:
+    """A map of states and what the engine needs to know about it (see the module docstring).
+
+    Args:
+        fn: the map: one state ``(n,) -> (n,)``, or with ``batched`` a chunk ``(B, n) -> (B,
+            n)``; with ``observables`` it returns ``(images, values)``. Jittable.
+        batched: ``fn`` takes chunks (the engine calls it on each device's rows) instead of
+            single states (the engine vmaps it).
+        admissible: batched predicate ``(B, n) -> (B,)`` bool of the states in the state space;
+            test points where it is false have no image and are not counted.
+        observables: names of the ``m`` per-step values ``fn`` returns with its images.
+        oversample: Monte Carlo candidates per test point drawn to find admissible ones.
+
+    Frozen and hashable: equal maps (the same functions and options) share compiled
+    kernels. Calling a ``Map`` calls ``fn``.
+    """
+
+    fn: Callable
+    batched: bool = False
+    admissible: Callable[[jax.Array], jax.Array] | None = None
+    observables: tuple[str, ...] = ()
+    oversample: int = OVERSAMPLE
+
+    def __post_init__(self) -> None:
+        if not callable(self.fn):
+            raise ValueError(f"Map: fn must be callable, got {self.fn!r}")
+        if not isinstance(self.batched, bool):
+            raise ValueError(f"Map: batched must be a bool, got {self.batched!r}")
+        if self.admissible is not None and not callable(self.admissible):
+            raise ValueError(f"Map: admissible must be callable or None, got {self.admissible!r}")
+        names = self.observables
+        if isinstance(names, str) or not all(isinstance(a, str) for a in names):
+            raise ValueError(f"Map: observables must be a tuple of names, got {names!r}")
+        object.__setattr__(self, "observables", tuple(names))
+        over = self.oversample
+        if isinstance(over, bool) or not isinstance(over, (int, np.integer)) or over < 1:
+            raise ValueError(f"Map: oversample must be a positive integer, got {over!r}")
+
+    def __call__(self, x):
+        return self.fn(x)
 
 
-def is_batched(f: Map) -> bool:
-    """Whether ``f`` is a batched map ``(B, n) -> (B, n)`` (``f.batched`` true)."""
-    return bool(getattr(f, "batched", False))
-
-
-def observables_of(f: Map) -> tuple[str, ...]:
-    """Names of the per-step values ``f`` returns along with its images (``f.observables``;
-    empty for a plain map)."""
-    names = getattr(f, "observables", None) or ()
-    if isinstance(names, str) or not all(isinstance(a, str) for a in names):
-        raise ValueError(f"f.observables must be a tuple of names, got {names!r}")
-    return tuple(names)
+def as_map(f: Map | Callable) -> Map:
+    """``f`` if it is a :class:`Map`, else ``Map(f)`` (a plain point map)."""
+    if isinstance(f, Map):
+        return f
+    if not callable(f):
+        raise ValueError(f"expected a Map or a callable, got {type(f).__name__}")
+    return Map(f)
 
 
 def _check_map(f: Map, n: int) -> None:
     """ValueError unless ``f`` maps states of dimension ``n`` as the engine expects (point
-    or batched, with ``f.observables`` and ``f.admissible`` as declared)."""
-    batched = is_batched(f)
-    names = observables_of(f)
+    or batched, with ``observables`` and ``admissible`` as declared)."""
+    batched, names = f.batched, f.observables
     fdt = jnp.result_type(float)
     shape = (2, n) if batched else (n,)
     out = jax.eval_shape(f, jax.ShapeDtypeStruct(shape, fdt))
@@ -143,18 +174,17 @@ def _check_map(f: Map, n: int) -> None:
         out = out[0]
     if getattr(out, "shape", None) != shape:
         raise ValueError(f"{kind} must map shape {shape} to {shape}, it returns {out}")
-    admissible = getattr(f, "admissible", None)
-    if admissible is not None:
-        ok = jax.eval_shape(admissible, jax.ShapeDtypeStruct((2, n), fdt))
+    if f.admissible is not None:
+        ok = jax.eval_shape(f.admissible, jax.ShapeDtypeStruct((2, n), fdt))
         if getattr(ok, "shape", None) != (2,) or ok.dtype != jnp.bool_:
-            raise ValueError(f"f.admissible must map shape (2, {n}) to (2,) bool, got {ok}")
+            raise ValueError(f"admissible must map shape (2, {n}) to (2,) bool, got {ok}")
 
 
 def _images(f: Map, x: jax.Array) -> jax.Array:
     """Images ``(M, n)`` of the states ``x`` ``(M, n)`` (vmapped for a point map; the
     observables, if any, dropped)."""
-    out = f(x) if is_batched(f) else jax.vmap(f)(x)
-    return out[0] if observables_of(f) else out
+    out = f.fn(x) if f.batched else jax.vmap(f.fn)(x)
+    return out[0] if f.observables else out
 
 
 def _jacobians(f: Map, x: jax.Array) -> jax.Array:
@@ -171,10 +201,8 @@ class BoxMap:
     """A map ``f`` acting on boxes through test points.
 
     Args:
-        f: jittable map of one state ``(n,) -> (n,)`` (the engine vmaps and jits it), or
-            a batched map ``(B, n) -> (B, n)`` with ``f.batched = True`` (jitted and
-            called on each device's block of a chunk); optionally with
-            ``f.admissible`` (see the module docstring).
+        f: a :class:`Map` (a plain callable is a point map ``(n,) -> (n,)``, vmapped and
+            jitted; a batched map is jitted and called on each device's block of a chunk).
         grid: the box grid (domain) that images are looked up in.
         points: test-point strategy, or an int ``k`` for ``MonteCarlo(k)``.
         chunk: test points per device call (memory stays bounded by this); each call
@@ -190,17 +218,18 @@ class BoxMap:
     """
 
     def __init__(
-        self, f: Map, grid: BoxGrid, points: int | PointStrategy, *, chunk: int = DEFAULT_CHUNK
+        self, f: Map | Callable, grid: BoxGrid, points: int | PointStrategy, *, chunk: int = DEFAULT_CHUNK
     ) -> None:
         if not isinstance(grid, BoxGrid):
             raise ValueError(f"grid must be a BoxGrid, got {type(grid).__name__}")
         if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
             raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
         n = grid.ndim
+        f = as_map(f)
         _check_map(f, n)
-        self.batched = is_batched(f)
-        self.observables = observables_of(f)
-        self.admissible = getattr(f, "admissible", None)
+        self.batched = f.batched
+        self.observables = f.observables
+        self.admissible = f.admissible
         self.f = f
         self.grid = grid
         self.points = as_strategy(points)
@@ -316,7 +345,7 @@ class OuterBoxMap:
     (:func:`rect_runs`), whose boxes in the collection are runs of positions, so the
     selection and the box graph cost O(boxes + edges), not O(cells of the grid).
     Rectangles are clipped to the domain (periodic dimensions wrap); a rectangle with a
-    non-finite bound, or none of whose lattice points is admissible (``f.admissible``),
+    non-finite bound, or none of whose lattice points is admissible (``Map.admissible``),
     is empty (the box has no known image).
 
     Args:
@@ -326,7 +355,7 @@ class OuterBoxMap:
         chunk: lattice images per device call.
     """
 
-    def __init__(self, f: Map, grid: BoxGrid, mode: Outer, *, chunk: int = DEFAULT_CHUNK) -> None:
+    def __init__(self, f: Map | Callable, grid: BoxGrid, mode: Outer, *, chunk: int = DEFAULT_CHUNK) -> None:
         if not isinstance(grid, BoxGrid):
             raise ValueError(f"grid must be a BoxGrid, got {type(grid).__name__}")
         if not isinstance(mode, Outer):
@@ -334,12 +363,11 @@ class OuterBoxMap:
         if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
             raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
         n = grid.ndim
+        f = as_map(f)
         _check_map(f, n)
         self.f, self.grid, self.points = f, grid, mode
         self.observables: tuple[str, ...] = ()
-        if mode.bound == "interval" and (
-            is_batched(f) or observables_of(f) or getattr(f, "admissible", None)
-        ):
+        if mode.bound == "interval" and (f.batched or f.observables or f.admissible is not None):
             raise ValueError("bound='interval' needs a plain point map (n,) -> (n,)")
         per_box = 1 if mode.bound == "interval" else mode.k**n
         self.n_devices = len(jax.devices())
@@ -401,13 +429,13 @@ class OuterBoxMap:
 def _compiled_outer(f: Map, grid: BoxGrid, mode: Outer) -> Callable:
     """``jit(_outer_rects)`` for ``(f, grid, mode)``, from the kernel cache of
     :func:`_compiled` (the interval enclosure is built once per entry)."""
-    key = ("outer", _map_key(f), grid, mode)
+    key = ("outer", f, grid, mode)
     if key not in _KERNELS:
         enclose = None
         if mode.bound == "interval":
             from vibrojax.interval import enclosure
 
-            enclose = enclosure(f, grid.ndim)
+            enclose = enclosure(f.fn, grid.ndim)
         _KERNELS[key] = (f, jax.jit(partial(_outer_rects, f, grid, mode, enclose)))
         if len(_KERNELS) > _KERNELS_MAX:
             _KERNELS.popitem(last=False)
@@ -424,10 +452,9 @@ def _outer_rects(f, grid: BoxGrid, mode: Outer, enclose, keys, shifts, cells, wi
         u = jnp.broadcast_to(jnp.asarray(mode.lattice(n), fdt), (keys.shape[0], mode.k**n, n))
         x = _place(grid, keys, shifts, cells, width, u)
         y = _images(f, x.reshape(-1, n)).reshape(x.shape)
-        admissible = getattr(f, "admissible", None)
         ok = jnp.all(jnp.isfinite(y), axis=-1)
-        if admissible is not None:
-            ok = ok & admissible(x.reshape(-1, n)).reshape(ok.shape)
+        if f.admissible is not None:
+            ok = ok & f.admissible(x.reshape(-1, n)).reshape(ok.shape)
         lo = jnp.min(jnp.where(ok[..., None], y, jnp.inf), axis=1)
         hi = jnp.max(jnp.where(ok[..., None], y, -jnp.inf), axis=1)
         empty = ~jnp.any(ok, axis=1)
@@ -554,7 +581,7 @@ def run_positions(boxes: BoxSet, lo: np.ndarray, hi: np.ndarray
     return np.searchsorted(boxes.keys, lo), np.searchsorted(boxes.keys, hi)
 
 
-def box_map(f: Map, grid: BoxGrid, points: int | PointStrategy | Outer, *,
+def box_map(f: Map | Callable, grid: BoxGrid, points: int | PointStrategy | Outer, *,
             chunk: int = DEFAULT_CHUNK) -> BoxMap | OuterBoxMap:
     """The box map the engine uses for ``points``: an :class:`OuterBoxMap` for an
     :class:`~vibrojax.boxes.Outer`, else a sampled :class:`BoxMap` (test points: an int
@@ -599,8 +626,8 @@ def _image_keys(
     n = grid.ndim
     x, inside = map_test_points(f, grid, points, keys, shifts, cells, width, depth)
     xf = x.reshape(-1, n)
-    out = f(xf) if is_batched(f) else jax.vmap(f)(xf)
-    names = observables_of(f)
+    out = f.fn(xf) if f.batched else jax.vmap(f.fn)(xf)
+    names = f.observables
     yf, vf = out if names else (out, jnp.zeros((xf.shape[0], 0), xf.dtype))
     tk = grid.key_from_params(yf.reshape(x.shape), shifts, cells, width)
     ok = valid[:, None] & jnp.ones(x.shape[:-1], dtype=bool)
@@ -616,7 +643,7 @@ def _image_keys(
 
 
 def map_test_points(
-    f: Map,
+    f: Map | Callable,
     grid: BoxGrid,
     points: PointStrategy,
     keys: jax.Array,
@@ -626,9 +653,9 @@ def map_test_points(
     depth: jax.Array,
 ) -> tuple[jax.Array, jax.Array | None]:
     """The test points ``(B, k, n)`` the engine maps for the boxes ``keys`` and whether
-    each is admissible (None without ``f.admissible``); jittable.
+    each is admissible (None without ``Map.admissible``); jittable.
 
-    With ``f.admissible`` and a :class:`MonteCarlo` strategy they are the first ``k``
+    With ``Map.admissible`` and a :class:`MonteCarlo` strategy they are the first ``k``
     admissible points among the box's ``k`` Monte Carlo points followed by
     ``(OVERSAMPLE - 1) k`` further candidates (:func:`extra_unit_points`); a box whose
     ``k`` Monte Carlo points are all admissible keeps exactly those. A box with fewer
@@ -636,8 +663,8 @@ def map_test_points(
     :class:`~vibrojax.boxes.Adaptive` points the grid follows the Jacobian of ``f`` at the
     box centre, and the unused slots are marked not admissible."""
     n = grid.ndim
-    admissible = getattr(f, "admissible", None)
-    over = int(getattr(f, "oversample", OVERSAMPLE))
+    f = as_map(f)
+    admissible, over = f.admissible, int(f.oversample)
     if isinstance(points, Adaptive):
         centre = _place(grid, keys, shifts, cells, width, jnp.zeros((keys.shape[0], 1, n)))
         u, used = points.grid_points(_jacobians(f, centre[:, 0]), width)
@@ -724,38 +751,16 @@ _KERNELS: OrderedDict[tuple, tuple[Map, Callable]] = OrderedDict()
 _KERNELS_MAX = 16
 
 
-def _ident(v: object) -> object:
-    try:
-        hash(v)
-        return v
-    except TypeError:
-        return ("id", id(v))
-
-
-def _map_key(f: Map) -> tuple:
-    """Cache key of a map: ``f`` itself if hashable (equal maps share a kernel), else its
-    identity, and the attributes that change the kernel (they may be set later)."""
-    try:
-        hash(f)
-        fkey: object = f
-    except TypeError:
-        fkey = ("id", id(f))
-    attrs = tuple(
-        _ident(getattr(f, a, None)) for a in ("batched", "admissible", "observables", "oversample")
-    )
-    return (fkey, attrs)
-
-
 def _compiled(f: Map, grid: BoxGrid, points: PointStrategy, mesh: Mesh) -> Callable:
     """``jit(_image_keys)`` for ``(f, grid, points)``, from a small LRU cache.
 
     On several devices the kernel is a ``shard_map`` over the 1-D ``mesh``: each device
     evaluates its own block of rows (boxes), so a batched map sees ``(B / D * k, n)``
-    states and no data moves between devices. ``f`` is part of the key if it is
-    hashable (equal maps share a kernel), else its identity is; the cache holds on to
-    ``f``, so that identity is not reused meanwhile.
+    states and no data moves between devices. ``f`` (a :class:`Map`, hashable:
+    equal maps share a kernel) is part of the key; the cache holds on to it, so that the
+    identities of its functions are not reused meanwhile.
     """
-    key = (_map_key(f), grid, points, tuple(mesh.devices.flat))
+    key = (f, grid, points, tuple(mesh.devices.flat))
     if key not in _KERNELS:
         kernel = partial(_image_keys, f, grid, points)
         if mesh.size > 1:
@@ -794,55 +799,16 @@ def _sort(tk: jax.Array) -> jax.Array:
     return jnp.sort(tk.ravel())
 
 
-def _fingerprint(boxes: BoxSet) -> str:
-    h = hashlib.sha256(boxes.keys.tobytes())
-    h.update(f"{boxes.depth}".encode())
-    return h.hexdigest()
-
-
-def _resume(
-    checkpoint: str | os.PathLike,
-    grid: BoxGrid,
-    points: PointStrategy | Outer,
-    start: BoxSet,
-    depth: int,
-) -> BoxSet | None:
-    """The boxes of a compatible checkpoint, None if there is none; ValueError if stale."""
-    if not result_paths(checkpoint)[0].exists():
-        return None
-    header = load_header(checkpoint)
-    meta = header.get("meta", {})
-    saved = load_boxes(checkpoint)
-    problems = []
-    if meta.get("algorithm") != "relative_attractor":
-        problems.append("it was not written by relative_attractor")
-    if saved.grid != grid:
-        problems.append(f"its domain is {saved.grid!r}")
-    if header.get("points") != points.to_dict():
-        problems.append(f"its test points are {header.get('points')}")
-    if meta.get("start") != _fingerprint(start):
-        problems.append("it started from a different box collection")
-    if problems:
-        raise ValueError(
-            f"checkpoint {checkpoint} does not belong to this run: " + "; ".join(problems)
-        )
-    if saved.depth > depth:
-        raise ValueError(
-            f"checkpoint {checkpoint} is at depth {saved.depth}, beyond the requested {depth}"
-        )
-    return saved
-
-
 def relative_attractor(
-    f: Map,
+    f: Map | Callable,
     grid: BoxGrid,
     depth: int,
     points: int | PointStrategy | Outer,
     *,
     start: BoxSet | None = None,
     progress: bool = True,
-    checkpoint: str | os.PathLike | None = None,
     chunk: int = DEFAULT_CHUNK,
+    on_step: Callable[[BoxSet], None] | None = None,
 ) -> BoxSet:
     """Box covering of the relative global attractor ``A_Q`` (Eq. (37)) at ``depth``.
 
@@ -860,12 +826,10 @@ def relative_attractor(
             set where the enclosure is rigorous).
         start: initial collection on ``grid`` at a depth ``<= depth``.
         progress: show a tqdm bar over the depth steps.
-        checkpoint: file stem; after every depth step the collection is saved there, and
-            a later call with the same arguments (a larger ``depth`` allowed) resumes from
-            the last completed step. Test points depend only on box key and depth, so the
-            result equals that of an uninterrupted run. A checkpoint of another domain,
-            strategy or start raises ValueError; the map itself cannot be checked.
         chunk: test points per device call.
+        on_step: called with the collection after every depth step (for progress reports
+            or checkpoints: :func:`vibrojax.io.checkpointed_attractor` saves it there and
+            resumes from it; this function itself does no file I/O).
 
     Returns:
         The covering as a :class:`BoxSet` at ``depth`` (possibly empty).
@@ -876,24 +840,21 @@ def relative_attractor(
         raise ValueError("start must be a BoxSet on the given grid")
     if boxes.depth > depth:
         raise ValueError(f"start is at depth {boxes.depth}, beyond the requested {depth}")
-    meta = {"algorithm": "relative_attractor", "start": _fingerprint(boxes)}
-    if checkpoint is not None:
-        boxes = _resume(checkpoint, grid, boxmap.points, boxes, depth) or boxes
     with tqdm(
         total=depth, initial=boxes.depth, desc="relative attractor", disable=not progress
     ) as bar:
         while boxes.depth < depth:
             boxes = boxes.subdivide()
             boxes = boxes.select(boxmap.hits(boxes))
-            if checkpoint is not None:
-                save_boxes(checkpoint, boxes, meta, points=boxmap.points)
+            if on_step is not None:
+                on_step(boxes)
             bar.update(1)
             bar.set_postfix(boxes=len(boxes))
     return boxes
 
 
 def unstable_set(
-    f: Map,
+    f: Map | Callable,
     grid: BoxGrid,
     depth: int,
     seed_boxes: BoxSet | np.ndarray,

@@ -86,7 +86,7 @@ class TransferOperator:
         n_points: ``(N,)`` test points per box.
         points: the test-point strategy used (for provenance), or None.
         observables: optional ``{name: (N,) array}``, per box the mean of a per-step
-            quantity over the box's test points (``f.observables``, see
+            quantity over the box's test points (``Map.observables``, see
             :mod:`vibrojax.setoriented`); NaN for a box without a usable test point.
         observed: ``(N,)`` number of test points behind those means.
     """
@@ -184,7 +184,7 @@ def _runs(table: jax.Array, tk: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def transition_matrix(
-    f: Map,
+    f: Map | Callable,
     boxes: BoxSet,
     points: int | PointStrategy | Outer,
     *,
@@ -197,10 +197,10 @@ def transition_matrix(
     image keys are located in the collection and run-length counted on the device, and
     the (source, target, count) triples are assembled into a CSR matrix on the host.
 
-    With ``f.admissible`` (see :mod:`vibrojax.setoriented`), ``n_points`` counts only a
+    With ``Map.admissible`` (see :mod:`vibrojax.setoriented`), ``n_points`` counts only a
     box's test points inside the state space, so ``escape`` is the fraction of its
     admissible points whose image left; a box with no admissible test point keeps the
-    nominal count and escapes entirely (its image is unknown). With ``f.observables``,
+    nominal count and escapes entirely (its image is unknown). With ``Map.observables``,
     the result's ``observables`` hold their box means (``observed``: from how many
     test points).
 
@@ -677,7 +677,7 @@ def conditionally_invariant_measure(
 
 
 def pipeline_throughput(
-    f: Map,
+    f: Map | Callable,
     boxes: BoxSet,
     points: int | PointStrategy,
     repeats: int = 3,
@@ -687,7 +687,7 @@ def pipeline_throughput(
     """Test points per second of :func:`transition_matrix` (test points, map, key lookup,
     counting, transfer and assembly) and of the bare map on the same test points.
 
-    The bare map is ``jit(f)`` for a batched map (``f.batched``), else ``jit(vmap(f))``,
+    The bare map is ``jit(f)`` for a batched map (``Map.batched``), else ``jit(vmap(f))``,
     called on exactly the chunks the pipeline evaluates (same boxes per call, same
     padding), with the test points made beforehand and not timed; with several devices
     each chunk is sharded over them as in the pipeline. Both rates are the best of
@@ -721,11 +721,12 @@ def pipeline_throughput(
         keys[: part.size] = part
         x = make(jnp.asarray(keys), *params).reshape(-1, n)
         chunks.append(jax.device_put(x, sharding).block_until_ready())
+    fn = boxmap.f.fn
     if boxmap.batched and boxmap.n_devices > 1:
         row = PartitionSpec("points")
-        fv = jax.jit(jax.shard_map(f, mesh=sharding.mesh, in_specs=row, out_specs=row))
+        fv = jax.jit(jax.shard_map(fn, mesh=sharding.mesh, in_specs=row, out_specs=row))
     else:
-        fv = jax.jit(f if boxmap.batched else jax.vmap(f))
+        fv = jax.jit(fn if boxmap.batched else jax.vmap(fn))
 
     def bare() -> None:
         jax.block_until_ready([fv(x) for x in chunks])

@@ -52,7 +52,7 @@ from scipy import stats
 from vibrojax import drill_analysis as da
 from vibrojax.boxes import BoxGrid, BoxSet, MonteCarlo
 from vibrojax.models.free_mass import FreeMassDrill, Status, impact_map
-from vibrojax.setoriented import relative_attractor
+from vibrojax.setoriented import Map, relative_attractor
 from vibrojax.transfer import (
     attractors,
     conditionally_invariant_measure,
@@ -703,12 +703,7 @@ def _landing_escapes(f):
         landed = values[:, col] > 0
         return jnp.where(landed[:, None], jnp.nan, images), values
 
-    g.batched = True
-    g.admissible = f.admissible
-    g.observables = f.observables
-    g.model = f.model
-    g.absorb_landing = True
-    return g
+    return Map(g, batched=True, admissible=f.admissible, observables=f.observables)
 
 
 def gap_map(model: FreeMassDrill, *, absorb_landing: bool = True, budget: int | None = None):
@@ -718,8 +713,8 @@ def gap_map(model: FreeMassDrill, *, absorb_landing: bool = True, budget: int | 
     A box of these coordinates spans a fixed *ratio* of gaps, so a squeeze sequence
     (the gap shrinking about 0.66 per step at nearly fixed phase until the pinch) is
     followed box by box down to picometres, where the map's own coordinates lump every
-    gap below a box width (0.3 mm at depth 18) together. Same attributes as ``box_map``
-    (``batched``, ``admissible``, ``observables``). With ``absorb_landing`` a landing
+    gap below a box width (0.3 mm at depth 18) together. A batched ``Map`` like ``box_map``'s
+    (with ``admissible`` and ``observables``). With ``absorb_landing`` a landing
     step is an escape (its image NaN) but keeps its observables (``landed`` = 1), so the
     escape can be split into landing and leaving the domain; without, a landing's image
     (a stack release, gap 0) still leaves every gap grid.
@@ -731,11 +726,8 @@ def gap_map(model: FreeMassDrill, *, absorb_landing: bool = True, budget: int | 
         images, values = f(from_gap_coordinates(model, w))
         return to_gap_coordinates(model, images), values
 
-    g.batched = True
-    g.admissible = lambda w: w[:, 3] <= w[:, 2] + w_plunger * jnp.sin(w[:, 0])
-    g.observables = f.observables
-    g.model = model
-    g.absorb_landing = False
+    g = Map(g, batched=True, admissible=lambda w: w[:, 3] <= w[:, 2] + w_plunger * jnp.sin(w[:, 0]),
+            observables=f.observables)
     return _landing_escapes(g) if absorb_landing else g
 
 

@@ -5,13 +5,14 @@ from .free_mass import (
     PINCH_RULES,
     FreeMassDrill,
     ImpactInfo,
+    PinchOutcome,
     Status,
-    drill_map,
     impact_map,
     pinch_chatter_bound,
     pinch_outcome,
     simultaneous_pinch,
 )
 
-__all__ = ["CHATTER_MARGIN", "PINCH_RULES", "FreeMassDrill", "ImpactInfo", "Status", "drill_map",
+__all__ = ["CHATTER_MARGIN", "PINCH_RULES", "FreeMassDrill", "ImpactInfo", "PinchOutcome",
+           "Status",
            "impact_map", "pinch_chatter_bound", "pinch_outcome", "simultaneous_pinch"]

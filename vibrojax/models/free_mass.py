@@ -33,8 +33,10 @@ __all__ = [
     "STICK_TIME",
     "FreeMassDrill",
     "ImpactInfo",
+    "Leg",
+    "LegEnd",
+    "PinchOutcome",
     "Status",
-    "drill_map",
     "impact_map",
     "pinch_chatter_bound",
     "pinch_outcome",
@@ -50,8 +52,25 @@ SQUEEZE_ITERS = 256  # explicit sub-impacts of a per-lane pinch (squeezed ball)
 SQUEEZE_HEIGHT = 1e-8  # ball height (in ℓ) below which a ball moving down is squeezed
 PINCH_RULES = ("sequential", "simultaneous")  # values of FreeMassDrill.pinch_rule
 
-FLIGHT, REST, CARRY = 0, 1, 2
-_NONE, _PLUNGER, _PINCH, _CARRY_PINCH, _RELEASE, _SQUEEZE = 0, 1, 2, 3, 4, 5
+
+
+class Leg(enum.IntEnum):
+    """The kind of motion a lane of the root finder is following (its gap function)."""
+
+    FLIGHT = 0  #: ball in free flight towards the deflector or the plunger (gap: tip − ball)
+    REST = 1  #: ball resting on the deflector, the tip coming down on it (gap: tip height)
+    CARRY = 2  #: ball sticking to the tip, carried until the tip's acceleration releases it
+
+
+class LegEnd(enum.IntEnum):
+    """How a lane's search ended (turned into a `Status` by ``_finish``)."""
+
+    NONE = 0  #: not finished (within the budget)
+    PLUNGER = 1  #: an ordinary ball–plunger impact
+    PINCH = 2  #: the tip landed on the resting ball (a pinch between tip and deflector)
+    CARRY_PINCH = 3  #: the carried ball reached the deflector (a pinch)
+    RELEASE = 4  #: the carried ball was released (the tip accelerates away)
+    SQUEEZE = 5  #: the state was already a pinch (ball squeezed, moving into the deflector)
 
 
 class Status(enum.IntEnum):
@@ -171,7 +190,32 @@ class ImpactInfo(NamedTuple):
 # ---------------------------------------------------------------------------------------------
 # The pinch: sequential sub-impacts, computed once per model for a unit direction.
 # ---------------------------------------------------------------------------------------------
-def pinch_outcome(mu, alpha1, alpha2, v0, q0, iters: int = PINCH_ITERS):
+class PinchOutcome(NamedTuple):
+    """The end of a pinch sequence (dimensionless, per unit ball mass)."""
+
+    v: jax.Array  #: the ball's velocity after the sequence
+    q: jax.Array  #: the tip's velocity after it
+    impulse: jax.Array  #: deflector impulse
+    energy: jax.Array  #: kinetic energy lost at the deflector
+    hits: jax.Array  #: explicit deflector sub-impacts
+    separated: jax.Array  #: both contacts open at the end (else a plastic landing)
+    resolved: jax.Array  #: separated, or the tail was summed in closed form
+
+
+class _SubImpacts(NamedTuple):
+    """Loop state of `pinch_outcome`: velocities scaled by the power of two ``scale``."""
+
+    v: jax.Array  #: ball velocity / scale
+    q: jax.Array  #: tip velocity / scale
+    imp: jax.Array  #: deflector impulse so far (unscaled)
+    eng: jax.Array  #: deflector energy so far (unscaled)
+    n: jax.Array  #: deflector sub-impacts so far
+    done: jax.Array  #: the contacts have separated
+    last_pb: jax.Array  #: the last sub-impact was at the plunger
+    scale: jax.Array  #: a power of two keeping max(|v|, |q|) in [1/2, 1)
+
+
+def pinch_outcome(mu, alpha1, alpha2, v0, q0, iters: int = PINCH_ITERS) -> PinchOutcome:
     """Resolve the pinch sequence from ball/plunger velocities (v0, q0) (dimensionless).
 
     While the plunger approaches the ball (q − v < 0) apply the plunger–ball law
@@ -184,8 +228,8 @@ def pinch_outcome(mu, alpha1, alpha2, v0, q0, iters: int = PINCH_ITERS):
     summed in closed form, velocities → 0, impulse = remaining momentum, energy a
     discrete Lyapunov sum Σ (cᵀAᵏz)² (c: the ball row of PB).
 
-    Returns (v_f, q_f, impulse, energy, n_deflector_subimpacts, separated, resolved);
-    ``resolved`` is false when the sequence neither separated nor is geometric
+    Returns a `PinchOutcome` (v_f, q_f, impulse, energy, n_deflector_subimpacts,
+    separated, resolved); ``resolved`` is false when the sequence neither separated nor is geometric
     (complex eigenvalues: it would separate after more than ``iters`` sub-impacts).
     """
     dt = jnp.result_type(v0, float)
@@ -205,27 +249,25 @@ def pinch_outcome(mu, alpha1, alpha2, v0, q0, iters: int = PINCH_ITERS):
         # underflowing (in float32 after ~1800 sub-impacts, which then looked separated).
         # Scaling by powers of two is exact (float64 results agree with unscaled ones to
         # rounding: the compiler may contract the scaled arithmetic differently).
-        v, q, imp, eng, n, done, last_pb, scale = c
+        v, q, scale = c.v, c.q, c.scale
         approach_p = q - v < 0
         approach_d = (~approach_p) & (v < 0)
         vp, qp = pb(v, q)
         vn = jnp.where(approach_p, vp, jnp.where(approach_d, -a2 * v, v))
         qn = jnp.where(approach_p, qp, q)
-        imp = imp + jnp.where(approach_d, (1.0 + a2) * (-v) * scale, 0.0)
-        eng = eng + jnp.where(approach_d, 0.5 * (1.0 - a2 * a2) * v * v * scale * scale, 0.0)
-        n = n + approach_d.astype(n.dtype)
-        done_n = done | ~(approach_p | approach_d)
+        imp = c.imp + jnp.where(approach_d, (1.0 + a2) * (-v) * scale, 0.0)
+        eng = c.eng + jnp.where(approach_d, 0.5 * (1.0 - a2 * a2) * v * v * scale * scale, 0.0)
+        n = c.n + approach_d.astype(c.n.dtype)
+        done_n = c.done | ~(approach_p | approach_d)
         big = jnp.maximum(jnp.abs(vn), jnp.abs(qn))
         e = jnp.where((big > 0) & jnp.isfinite(big), jnp.frexp(big)[1], 0)
         vn, qn, scale_n = jnp.ldexp(vn, -e), jnp.ldexp(qn, -e), jnp.ldexp(scale, e)
-        keep = done
-        return (jnp.where(keep, v, vn), jnp.where(keep, q, qn), jnp.where(keep, c[2], imp),
-                jnp.where(keep, c[3], eng), jnp.where(keep, c[4], n), done_n,
-                jnp.where(keep, last_pb, approach_p), jnp.where(keep, scale, scale_n))
+        new = _SubImpacts(vn, qn, imp, eng, n, done_n, approach_p, scale_n)
+        return jax.tree_util.tree_map(lambda old, nw: jnp.where(c.done, old, nw), c, new)
 
     z = jnp.zeros((), dt)
-    init = (jnp.asarray(v0, dt), jnp.asarray(q0, dt), z, z, jnp.zeros((), jnp.int32),
-            jnp.zeros((), bool), jnp.zeros((), bool), jnp.ones((), dt))
+    init = _SubImpacts(jnp.asarray(v0, dt), jnp.asarray(q0, dt), z, z, jnp.zeros((), jnp.int32),
+                       jnp.zeros((), bool), jnp.zeros((), bool), jnp.ones((), dt))
     v, q, imp, eng, n, done, last_pb, scale = lax.fori_loop(0, iters, body, init)
     v, q = v * scale, q * scale  # the velocities themselves (they may underflow now)
 
@@ -254,7 +296,7 @@ def pinch_outcome(mu, alpha1, alpha2, v0, q0, iters: int = PINCH_ITERS):
     q = jnp.where(done, q, 0.0)
     tr, det = m11 + m22, m11 * m22 - m12 * m21
     geometric = tr * tr - 4.0 * det >= 0  # real eigenvalues: no late separation
-    return v, q, imp, eng, n, done, done | geometric
+    return PinchOutcome(v, q, imp, eng, n, done, done | geometric)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -340,19 +382,21 @@ def pinch_chatter_bound(mu, alpha1, alpha2, kappa_s, v, q):
 # The impact map
 # ---------------------------------------------------------------------------------------------
 class _Consts(NamedTuple):
-    A: jax.Array
-    eps_g: jax.Array
-    a: jax.Array
-    mu: jax.Array
-    a1: jax.Array
-    a2: jax.Array
-    c2: tuple  # per segment kind
-    amp: tuple
-    kappa_tol: jax.Array
-    eps: float
+    """The model in the map's units (length ℓ, time 1/Ω; docs/contact_rules.md)."""
+
+    A: jax.Array  #: oscillator amplitude u0/ℓ
+    eps_g: jax.Array  #: gravity g/(ℓΩ²)
+    a: jax.Array  #: preload acceleration (F_A/M)/(ℓΩ²)
+    mu: jax.Array  #: mass ratio M/m
+    a1: jax.Array  #: restitution ball–plunger α1
+    a2: jax.Array  #: restitution ball–deflector α2
+    c2: tuple  #: per `Leg`: quadratic coefficient of the leg's gap function
+    amp: tuple  #: per `Leg`: amplitude of the gap function's oscillating (cos φ) term
+    kappa_tol: jax.Array  #: rounding level of the sticking acceleration κ
+    eps: float  #: machine epsilon of the dtype
 
 
-def _consts(model: FreeMassDrill, dt) -> _Consts:
+def map_constants(model: FreeMassDrill, dt) -> _Consts:
     A, eg, a = (jnp.asarray(v, dt) for v in model.dimensionless())
     mu = jnp.asarray(model.mass_ratio, dt)
     c2 = (-0.5 * a, -0.5 * (eg + a), -0.5 * (eg + a * mu / (1.0 + mu)))
@@ -363,7 +407,8 @@ def _consts(model: FreeMassDrill, dt) -> _Consts:
 
 
 def _by_kind(kind, values):
-    return jnp.where(kind == REST, values[1], jnp.where(kind == CARRY, values[2], values[0]))
+    return jnp.where(kind == Leg.REST, values[1],
+                     jnp.where(kind == Leg.CARRY, values[2], values[0]))
 
 
 def _stick(k: _Consts, r, kappa, sphi):
@@ -378,23 +423,25 @@ def _stick(k: _Consts, r, kappa, sphi):
 
 
 class _Carry(NamedTuple):
-    kind: jax.Array
-    g0: jax.Array
-    g1: jax.Array
-    cph: jax.Array
-    sph: jax.Array
-    ph: jax.Array
-    s: jax.Array
-    rem: jax.Array
-    vin: jax.Array
-    zeno: jax.Array
-    rest_at: jax.Array
-    hits: jax.Array
-    imp: jax.Array
-    eng: jax.Array
-    done: jax.Array
-    outcome: jax.Array
-    iters: jax.Array
+    """The root finder's state, one entry per lane (dimensionless; see vibrojax.events)."""
+
+    kind: jax.Array  #: the `Leg` being followed (int32)
+    g0: jax.Array  #: gap of the leg at the current point
+    g1: jax.Array  #: its rate (a relative velocity)
+    cph: jax.Array  #: cos of the current phase (rotated along with each step, not recomputed)
+    sph: jax.Array  #: sin of the current phase
+    ph: jax.Array  #: current phase in [0, 2π)
+    s: jax.Array  #: time since the start of the step
+    rem: jax.Array  #: time left in the leg (to the deflector, the release; inf: none)
+    vin: jax.Array  #: the ball's speed at the next deflector impact of this flight
+    zeno: jax.Array  #: a step certified in advance (a leg's first step, a Zeno tail; 0: none)
+    rest_at: jax.Array  #: time at which the ball came to rest (inf: not yet)
+    hits: jax.Array  #: deflector impacts so far (int32)
+    imp: jax.Array  #: deflector impulse so far
+    eng: jax.Array  #: deflector energy so far
+    done: jax.Array  #: the lane has finished (bool)
+    outcome: jax.Array  #: how it finished, a `LegEnd` (int32)
+    iters: jax.Array  #: root-finder iterations used (int32)
 
 
 def _opaque_one(x):
@@ -410,7 +457,7 @@ def _opaque_one(x):
     return 1 + jnp.minimum(jnp.isnan(x0).astype(jnp.int32), 0)
 
 
-def _init(k: _Consts, z):
+def start_legs(k: _Consts, z):
     ph = jnp.mod(z[..., 0], TWO_PI)
     X, Vx, Vy = z[..., 1], z[..., 2], z[..., 3]
     one = _opaque_one(z)
@@ -436,10 +483,10 @@ def _init(k: _Consts, z):
     # instantaneous pinch from the current velocities (resolved per lane later).
     vtiny = 8 * k.eps * (1 + jnp.abs(Vx) + jnp.abs(Vy))
     squeeze = valid & ~carry & (U <= SQUEEZE_HEIGHT) & (Vy < -vtiny)
-    # FLIGHT: deflector time (Eq. 28, stable form) and incoming speed.
+    # In flight: deflector time (Eq. 28, stable form) and incoming speed.
     D = jnp.sqrt(Vy * Vy + 2.0 * k.eps_g * U)
     sw = jnp.where(Vy > 0, (Vy + D) / k.eps_g, 2.0 * U / jnp.where(D - Vy > 0, D - Vy, 1.0))
-    # CARRY: plastic contact, then release where A cos φ rises through a.
+    # Carried: plastic contact, then release where A cos φ rises through a.
     pc = (Vy + k.mu * p) / (1.0 + k.mu)
     ratio = k.a / jnp.where(k.A > 0, k.A, 1.0)
     ph_rel = TWO_PI - jnp.arccos(jnp.clip(ratio, -1.0, 1.0))
@@ -447,7 +494,7 @@ def _init(k: _Consts, z):
     # A ball lying on the deflector (U = 0, Vy = 0: a stack release) starts at rest.
     resting = ~carry & ~squeeze & (U <= tol_u) & (jnp.abs(Vy) <= vtiny)
     zero = jnp.zeros_like(ph)
-    kind = jnp.where(carry, CARRY, jnp.where(resting, REST, FLIGHT)).astype(jnp.int32)
+    kind = jnp.where(carry, Leg.CARRY, jnp.where(resting, Leg.REST, Leg.FLIGHT)).astype(jnp.int32)
     g0 = jnp.where(carry, U, zero)
     # (a plunger at rest on the ball to rounding, as after a landing, is at rest)
     p_rest = jnp.where(jnp.abs(p) <= vtiny, 0.0, p)
@@ -461,7 +508,8 @@ def _init(k: _Consts, z):
         rem=jnp.where(carry, t_rel, jnp.where(resting, jnp.inf, sw)), vin=D, zeno=h0,
         rest_at=jnp.where(resting, zero, jnp.inf),
         hits=jnp.zeros(ph.shape, jnp.int32), imp=zero, eng=zero,
-        done=~valid | squeeze, outcome=jnp.where(squeeze, _SQUEEZE, _NONE).astype(jnp.int32),
+        done=~valid | squeeze,
+        outcome=jnp.where(squeeze, LegEnd.SQUEEZE, LegEnd.NONE).astype(jnp.int32),
         iters=jnp.zeros(ph.shape, jnp.int32))
     zc = jnp.stack([z[..., 0], X, Vx, Vy], axis=-1)
     return c, valid, carry, squeeze, p, zc
@@ -499,11 +547,11 @@ def _iterate(k: _Consts, c: _Carry) -> _Carry:
     s = c.s + h
     rem = c.rem - h
     tail_step = forced & (c.s > 0)  # a Zeno tail (the ball still bouncing), not a first step
-    imp = c.imp + jnp.where((c.kind == REST) & ~tail_step, k.eps_g * h, 0.0)
-    rest_at = jnp.where(tail_step & (c.kind == REST), s, c.rest_at)
+    imp = c.imp + jnp.where((c.kind == Leg.REST) & ~tail_step, k.eps_g * h, 0.0)
+    rest_at = jnp.where(tail_step & (c.kind == Leg.REST), s, c.rest_at)
 
     # Deflector impact at the end of a flight segment.
-    bounce = at_end & (c.kind == FLIGHT) & ~converged
+    bounce = at_end & (c.kind == Leg.FLIGHT) & ~converged
     vin = c.vin
     w = k.a2 * vin
     U0 = g0
@@ -522,7 +570,7 @@ def _iterate(k: _Consts, c: _Carry) -> _Carry:
     imp = imp + jnp.where(close, tail, 0.0)
     eng = eng + jnp.where(close, 0.5 * w * w, 0.0)
 
-    kind = jnp.where(close, REST, c.kind)
+    kind = jnp.where(close, Leg.REST, c.kind)
     g1 = jnp.where(close, U1, jnp.where(bounce, U1 - w, g1))
     rem = jnp.where(close, jnp.inf, jnp.where(bounce, 2.0 * w / k.eps_g, rem))
     zeno = jnp.where(close, jnp.where(w > 0, t_rest, 0.0), 0.0)
@@ -530,17 +578,17 @@ def _iterate(k: _Consts, c: _Carry) -> _Carry:
     vin = jnp.where(bounce, w, vin)
 
     # Lane finished: a contact found, or the carry phase ended (release).
-    release = at_end & (c.kind == CARRY) & ~converged
-    outcome = jnp.where(converged, jnp.where(c.kind == FLIGHT, _PLUNGER,
-                                             jnp.where(c.kind == REST, _PINCH, _CARRY_PINCH)),
-                        jnp.where(release, _RELEASE, _NONE))
+    release = at_end & (c.kind == Leg.CARRY) & ~converged
+    found = jnp.where(c.kind == Leg.FLIGHT, LegEnd.PLUNGER,
+                      jnp.where(c.kind == Leg.REST, LegEnd.PINCH, LegEnd.CARRY_PINCH))
+    outcome = jnp.where(converged, found, jnp.where(release, LegEnd.RELEASE, LegEnd.NONE))
     done = converged | release
     new = _Carry(kind, g0, g1, cph, sph, ph, s, rem, vin, zeno, rest_at, hits, imp, eng,
                  done, outcome, c.iters + 1)
     return jax.tree_util.tree_map(lambda n, o: jnp.where(act, n, o), new, c)
 
 
-def _run(k: _Consts, c: _Carry, n: int) -> _Carry:
+def run_legs(k: _Consts, c: _Carry, n: int) -> _Carry:
     """At most n iterations; stops early once every lane is done (cheap for small
     batches, as in `simulate`, and for the gathered retry buffers)."""
     def cond(state):
@@ -571,7 +619,7 @@ def _finish(k: _Consts, z, c: _Carry, valid, carry, pinch):
                                                        Status.OK))
 
     # (2) pinch outcomes per lane (see _pinches).
-    from_carry = c.outcome == _CARRY_PINCH
+    from_carry = c.outcome == LegEnd.CARRY_PINCH
     v_f, q_f, p_imp, p_eng, p_hits, sep, lam = pinch
     # Plastic landing: stack contact until A cos φ rises through ε + a.
     cth = (eg + a) / jnp.where(A > 0, A, 1.0)
@@ -585,9 +633,9 @@ def _finish(k: _Consts, z, c: _Carry, valid, carry, pinch):
     # In a carried pinch the ball momentum at arrival is v = q = −lam: impulse per unit
     # direction already includes it (direction (−1, −1)); from rest the direction is (0, −1).
 
-    is_p = c.outcome == _PLUNGER
-    is_k = (c.outcome == _PINCH) | from_carry | (c.outcome == _SQUEEZE)
-    is_r = c.outcome == _RELEASE
+    is_p = c.outcome == LegEnd.PLUNGER
+    is_k = (c.outcome == LegEnd.PINCH) | from_carry | (c.outcome == LegEnd.SQUEEZE)
+    is_r = c.outcome == LegEnd.RELEASE
     land = is_k & ~sep
     out_ph = jnp.where(land, ph_land, ph)
     out_X = jnp.where(is_p, Xp, jnp.where(is_k, jnp.where(sep, A * cph, A * c_l),
@@ -607,16 +655,18 @@ def _finish(k: _Consts, z, c: _Carry, valid, carry, pinch):
     pinch_t = jnp.where(is_k, s, jnp.inf)
     carry_t = jnp.where(carry, jnp.where(is_r, s, jnp.where(from_carry, s, 0.0)), 0.0)
 
-    finished = c.done & valid & (c.outcome != _NONE)
+    finished = c.done & valid & (c.outcome != LegEnd.NONE)
     status = jnp.where(~valid, Status.INVALID, jnp.where(finished, status, Status.BUDGET))
     keep = ~finished
     zn = jnp.stack([jnp.where(keep, z[..., 0], out_ph), jnp.where(keep, X0, out_X),
                     jnp.where(keep, Vx0, out_Vx), jnp.where(keep, Vy0, out_Vy)], axis=-1)
     f0 = jnp.zeros_like(s)
-    info = (jnp.where(keep, f0, flight), jnp.where(keep, 0, hits), jnp.where(keep, f0, imp),
-            jnp.where(keep, f0, eng), status.astype(jnp.int32), jnp.where(keep, f0, speed),
-            jnp.where(keep, jnp.inf, c.rest_at), jnp.where(keep, jnp.inf, pinch_t),
-            jnp.where(keep, f0, carry_t), c.iters)
+    info = ImpactInfo(  # dimensionless here; impact_map converts to SI units
+        flight_time=jnp.where(keep, f0, flight), deflector_hits=jnp.where(keep, 0, hits),
+        deflector_impulse=jnp.where(keep, f0, imp), deflector_energy=jnp.where(keep, f0, eng),
+        status=status.astype(jnp.int32), impact_speed=jnp.where(keep, f0, speed),
+        rest_time=jnp.where(keep, jnp.inf, c.rest_at), pinch_time=jnp.where(keep, jnp.inf, pinch_t),
+        carry_time=jnp.where(keep, f0, carry_t), iterations=c.iters)
     return zn, info
 
 
@@ -652,8 +702,8 @@ def _simultaneous_lanes(k: _Consts, ph, from_carry, lam):
     zero = jnp.zeros_like(lam)
     sep = ~close
     hits = sep.astype(jnp.int32)
-    return (jnp.where(sep, v_f, zero), jnp.where(sep, q_f, zero), imp, eng, hits, sep,
-            jnp.ones(lam.shape, bool))
+    return PinchOutcome(jnp.where(sep, v_f, zero), jnp.where(sep, q_f, zero), imp, eng, hits,
+                        sep, jnp.ones(lam.shape, bool))
 
 
 def _sequential_closes(k: _Consts, cph, v_f, q_f):
@@ -676,8 +726,20 @@ def _close_plastic(k: _Consts, close, imp, eng, v_f, q_f):
             jnp.where(close, zero, v_f), jnp.where(close, zero, q_f))
 
 
+class _LanePinch(NamedTuple):
+    """Per-lane pinch outcomes (dimensionless; zeros in lanes without a pinch)."""
+
+    v: jax.Array  #: ball velocity after the pinch
+    q: jax.Array  #: tip velocity after it
+    impulse: jax.Array  #: deflector impulse of the pinch (a closed chatter included)
+    energy: jax.Array  #: deflector energy of the pinch
+    hits: jax.Array  #: deflector sub-impacts (0 for a plastic landing)
+    separated: jax.Array  #: the contacts separate (else a plastic landing)
+    speed: jax.Array  #: the arrival speed |q0| of a tip or carried ball (0 for a squeeze)
+
+
 def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "sequential"):
-    """Per-lane pinch outcomes (v_f, q_f, impulse, energy, hits, separated, |q0|).
+    """Per-lane pinch outcomes (a `_LanePinch`) and whether each was resolved.
 
     A plunger landing on the resting ball and a carried ball reaching the deflector
     start from fixed directions, (0, −1) and (−1, −1): by homogeneity one sequence
@@ -693,18 +755,19 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "seque
     """
     dt = c.g0.dtype
     one = jnp.ones((), dt)
-    from_carry = c.outcome == _CARRY_PINCH
+    from_carry = c.outcome == LegEnd.CARRY_PINCH
     lam = -jnp.minimum(c.g1, 0.0)
     if rule == "sequential":
         rest = pinch_outcome(k.mu, k.a1, k.a2, 0.0 * one, -one)
         carr = pinch_outcome(k.mu, k.a1, k.a2, -one, -one)
-        tab = [jnp.where(from_carry, b, a) for a, b in zip(rest, carr)]
-        cols = (tab[0] * lam, tab[1] * lam, tab[2] * lam, tab[3] * lam * lam, tab[4], tab[5],
-                tab[6])
+        unit = PinchOutcome(*(jnp.where(from_carry, b, a) for a, b in zip(rest, carr)))
+        # homogeneity: velocities and impulse scale with the arrival speed, energy with its square
+        cols = unit._replace(v=unit.v * lam, q=unit.q * lam, impulse=unit.impulse * lam,
+                             energy=unit.energy * lam * lam)
     else:
         cols = _simultaneous_lanes(k, c.ph, from_carry, lam)
 
-    def gather(cols):
+    def gather(cols: PinchOutcome) -> PinchOutcome:
         idx = jnp.nonzero(squeeze, size=m, fill_value=0)[0]
         real = squeeze[idx]
         sq = jax.vmap(lambda v, q: pinch_outcome(k.mu, k.a1, k.a2, v, q, SQUEEZE_ITERS))(
@@ -712,7 +775,7 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "seque
         got = jnp.zeros_like(squeeze).at[idx].set(real)
         out = [full.at[idx].set(jnp.where(real, part, full[idx])) for full, part in zip(cols, sq)]
         out[-1] = out[-1] & (~squeeze | got)
-        return tuple(out)
+        return PinchOutcome(*out)
 
     v_f, q_f, imp, eng, hits, sep, ok = lax.cond(jnp.any(squeeze), gather, lambda c: c, cols)
     # Zeno closure of the sequential sequence (both rules for a squeezed ball): a
@@ -723,7 +786,7 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "seque
     sep = sep & ~close
     # A plastic landing has infinitely many sub-impacts: like Zeno tails, not counted.
     hits = jnp.where(sep, hits, 0)
-    return (v_f, q_f, imp, eng, hits, sep, jnp.where(squeeze, 0.0, lam)), ok
+    return _LanePinch(v_f, q_f, imp, eng, hits, sep, jnp.where(squeeze, 0.0, lam)), ok
 
 
 DEFAULT_RETRY = ((16, 1 / 8), (64, 1 / 64), (2048, 1 / 1024))
@@ -743,7 +806,7 @@ def _retry(k: _Consts, c: _Carry, extra: int, m: int) -> _Carry:
         pending = ~c.done & ~tried
         idx = jnp.nonzero(pending, size=m, fill_value=0)[0]
         real = pending[idx]  # fill_value repeats lane 0: write back only real entries
-        sub = _run(k, jax.tree_util.tree_map(lambda x: x[idx], c), extra)
+        sub = run_legs(k, jax.tree_util.tree_map(lambda x: x[idx], c), extra)
         c = jax.tree_util.tree_map(
             lambda full, part: full.at[idx].set(jnp.where(real, part, full[idx])), c, sub)
         return r + 1, c, tried.at[idx].set(tried[idx] | real)
@@ -794,9 +857,9 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 8,
     # Rescale to dimensionless (φ, X, Vx, Vy).
     ell, _, vel = (jnp.asarray(v, dt) for v in model.scales())
     zd = jnp.stack([zf[:, 0], zf[:, 1] / ell, zf[:, 2] / vel, zf[:, 3] / vel], axis=-1)
-    k = _consts(model, dt)
-    c, valid, carry, squeeze, p0, zd = _init(k, zd)
-    c = _run(k, c, budget)
+    k = map_constants(model, dt)
+    c, valid, carry, squeeze, p0, zd = start_legs(k, zd)
+    c = run_legs(k, c, budget)
     for extra, frac in retry:
         c = _retry(k, c, extra, max(1, math.ceil(frac * zf.shape[0])))
     m = max(1, math.ceil(retry[0][1] * zf.shape[0])) if retry else 1
@@ -805,30 +868,13 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 8,
     zn, info = _finish(k, zd, c, valid, carry, pinch)
     tscale = 1.0 / model.omega
     zn = jnp.stack([zn[:, 0], zn[:, 1] * ell, zn[:, 2] * vel, zn[:, 3] * vel], axis=-1)
-    returned = (info[4] == Status.BUDGET) | (info[4] == Status.INVALID)
+    returned = (info.status == Status.BUDGET) | (info.status == Status.INVALID)
     zn = jnp.where(returned[:, None], zf, zn)  # bit-exact input, not a rescaled copy
-    flight, hits, imp, eng, status, speed, rest_t, pinch_t, carry_t, iters = info
-    out = ImpactInfo(flight * tscale, hits, imp * vel, eng * vel * vel, status, speed * vel,
-                     rest_t * tscale, pinch_t * tscale, carry_t * tscale, iters)
+    out = info._replace(
+        flight_time=info.flight_time * tscale, deflector_impulse=info.deflector_impulse * vel,
+        deflector_energy=info.deflector_energy * vel * vel, impact_speed=info.impact_speed * vel,
+        rest_time=info.rest_time * tscale, pinch_time=info.pinch_time * tscale,
+        carry_time=info.carry_time * tscale)
     zn = zn.reshape(batch + (4,))
     out = ImpactInfo(*(x.reshape(batch) for x in out))
     return zn, out
-
-
-def drill_map(model: FreeMassDrill, *, budget: int = 8, retry: tuple = DEFAULT_RETRY):
-    """The impact map as a batched point map for the set-oriented engine.
-
-    Returns f with f(Z) for Z of shape (B, 4) giving the images (B, 4); lanes the
-    map could not resolve (BUDGET) or that are not valid states (INVALID) map to
-    NaN, so the engine drops them instead of taking them as fixed points. A STUCK
-    state maps to itself: it is a genuine absorbing state. ``f.batched`` is True.
-    """
-
-    def f(z):
-        zn, info = impact_map(model, z, budget=budget, retry=retry)
-        bad = (info.status == Status.BUDGET) | (info.status == Status.INVALID)
-        return jnp.where(bad[..., None], jnp.nan, zn)
-
-    f.batched = True
-    f.model = model
-    return f

@@ -1,4 +1,5 @@
-"""Benchmarks (``scripts/bench``): speed against accuracy of the impact map.
+"""Benchmarks (``scripts/bench``, or ``python benchmarks/bench.py [args]`` from the repo root):
+speed against accuracy of the impact map.
 
 For float64 and float32 and a few iteration budgets, maps a batch of about a
 million states spread over the region the attractor occupies, and measures maps
@@ -12,6 +13,10 @@ throughput (sweep.{md,json}); and, when cmgdb is installed (or with ``--engine``
 the set-oriented engine on the Hénon and Leslie maps in every box-map mode beside
 CMGDB's Morse graph at the same depths (engine.{md,json}). Tests never assert timings;
 numbers are for the machine the bench ran on (printed in the header).
+
+A program outside the package (as diffrax's and optimistix's ``benchmarks/``): it switches
+float64 on for itself; importing ``vibrojax`` never does. It uses public names only, the
+impact map's phases from :mod:`vibrojax.internal`.
 """
 
 from __future__ import annotations
@@ -30,30 +35,10 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import numpy as np
 
-from . import maps
-from .models.free_mass import (
-    DEFAULT_RETRY,
-    FreeMassDrill,
-    Status,
-    _consts,
-    _init,
-    _run,
-    impact_map,
-)
-
-
-def attractor_region_states(n: int, seed: int = 0, model: FreeMassDrill | None = None):
-    """n valid post-impact states spread over the region the chaotic set occupies:
-    phase uniform, x in (0, 4 mm], ẋ in ±0.3 m/s, ball 0–3 m/s slower than the plunger."""
-    model = model or FreeMassDrill()
-    rng = np.random.default_rng(seed)
-    u0, w = float(model.u0), float(model.u0) * float(model.omega)
-    ph = rng.uniform(0, 2 * np.pi, n)
-    x = rng.uniform(0, 4e-3, n)
-    xd = rng.uniform(-0.3, 0.3, n)
-    yd = xd + w * np.sin(ph) - rng.uniform(0, 3, n)
-    x = np.maximum(x, u0 * np.cos(ph) + 1e-9)
-    return np.stack([ph, x, xd, yd], -1)
+from vibrojax import Map, maps
+from vibrojax.drill_analysis import attractor_region_states, box_map
+from vibrojax.internal import map_constants, run_legs, start_legs
+from vibrojax.models.free_mass import DEFAULT_RETRY, FreeMassDrill, Status, impact_map
 
 
 def _time(fn, *args, repeats=3):
@@ -66,7 +51,7 @@ def _time(fn, *args, repeats=3):
     return best
 
 
-def _errors(z, info, zr, ir, omega):
+def _errors(z, info, zr, ir):
     st, sr = np.asarray(info.status), np.asarray(ir.status)
     same = (st == sr) & (np.asarray(info.deflector_hits) == np.asarray(ir.deflector_hits))
     ok = same & (sr != Status.INVALID)
@@ -76,8 +61,11 @@ def _errors(z, info, zr, ir, omega):
     dphi = np.abs((z[:, 0] - zr[:, 0] + np.pi) % (2 * np.pi) - np.pi)[ok]
     dstate = np.max(np.abs(z[:, 1:] - zr[:, 1:]) / (np.abs(zr[:, 1:]) + [1e-3, 1.0, 1.0]),
                     axis=1)[ok]
+    # pinches (the reference separates, lands or sticks): the status must agree in every lane
+    pinch = np.isin(sr, [Status.PINCH, Status.LANDED, Status.STUCK])
     return {
         "seq_diff_frac": float(1 - same.mean()),
+        "pinch_lanes": int(pinch.sum()), "pinch_status_diff": int((st != sr)[pinch].sum()),
         "budget_frac": float((st == Status.BUDGET).mean()),
         "t_rel_max": float(rel_t.max()), "t_rel_median": float(np.median(rel_t)),
         "t_rel_p999": float(np.quantile(rel_t, 0.999)),
@@ -93,7 +81,6 @@ def bench_impact_map(n: int = 2**20, budgets=(6, 8, 10, 16), repeats: int = 3):
     ref = impact_map(model, z64, budget=48, retry=((1024, 1 / 8), (16384, 1 / 256)))
     if np.any(np.asarray(ref[1].status) == Status.BUDGET):
         raise RuntimeError("bench reference left lanes unresolved")
-    omega = float(model.omega)
     rows = []
     for dtype in (jnp.float64, jnp.float32):
         z = z64.astype(dtype)
@@ -107,7 +94,7 @@ def bench_impact_map(n: int = 2**20, budgets=(6, 8, 10, 16), repeats: int = 3):
                    "n": n, "seconds": dt, "maps_per_s": n / dt,
                    "mean_iterations": float(it.mean()),
                    "within_budget": float((unfinished != Status.BUDGET).mean())}
-            row.update(_errors(zn, info, *ref, omega))
+            row.update(_errors(zn, info, *ref))
             rows.append(row)
             print(_fmt_row(row), flush=True)
     return rows
@@ -117,11 +104,11 @@ def profile(n: int = 2**20, budget: int = 10):
     """Seconds spent in setup, the certified iterations, retries and the finish."""
     model = FreeMassDrill()
     z = jnp.asarray(attractor_region_states(n))
-    k = _consts(model, z.dtype)
+    k = map_constants(model, z.dtype)
     ell, _, vel = model.scales()
     zd = jnp.stack([z[:, 0], z[:, 1] / ell, z[:, 2] / vel, z[:, 3] / vel], axis=-1)
-    t_init = _time(jax.jit(lambda zd: _init(k, zd)[0]), zd)
-    t_loop = _time(jax.jit(lambda zd: _run(k, _init(k, zd)[0], budget)), zd) - t_init
+    t_init = _time(jax.jit(lambda zd: start_legs(k, zd)[0]), zd)
+    t_loop = _time(jax.jit(lambda zd: run_legs(k, start_legs(k, zd)[0], budget)), zd) - t_init
     t_full = _time(jax.jit(lambda z: impact_map(model, z, budget=budget)), z)
     t_noretry = _time(jax.jit(lambda z: impact_map(model, z, budget=budget, retry=())), z)
     return {"n": n, "budget": budget, "setup_s": t_init, "iterations_s": t_loop,
@@ -135,13 +122,14 @@ def _fmt_row(r):
             f"{r['mean_iterations']:6.2f} | {r['within_budget']:7.4f} | {r['t_rel_max']:9.2e} | "
             f"{r['t_rel_median']:9.2e} | {r['t_rel_p999']:9.2e} | {r['phase_abs_p99']:9.2e} | "
             f"{r['phase_abs_max']:9.2e} | {r['state_rel_max']:9.2e} | "
-            f"{r['seq_diff_frac']:8.2e} | {r['budget_frac']:8.1e} |")
+            f"{r['seq_diff_frac']:8.2e} | {r['budget_frac']:8.1e} | "
+            f"{r['pinch_status_diff']:4d}/{r['pinch_lanes']:<5d} |")
 
 
 HEADER = ("| dtype   | budget | Mmaps/s  | iters  | in bud. | t rel max | t rel med | "
-          "t rel p999 | phase p99 | phase max | state max | seq diff | BUDGET   |\n"
+          "t rel p999 | phase p99 | phase max | state max | seq diff | BUDGET   | pinch diff |\n"
           "|---------|--------|----------|--------|---------|-----------|-----------|"
-          "-----------|-----------|-----------|-----------|----------|----------|")
+          "-----------|-----------|-----------|-----------|----------|----------|------------|")
 
 
 SWEEP_HEADER = ("| how | designs | starts | impacts | first call s | warm s | "
@@ -152,8 +140,8 @@ def bench_sweep(values: int = 1000, ics: int = 8, impacts: int = 1000, loop: int
     """Throughput of a parameter sweep: ``values`` mass ratios × ``ics`` starts ×
     ``impacts`` map steps with `vibrojax.time_averages` as one batched call, against
     the same work done one design at a time (``loop`` designs timed, per design)."""
-    from .measures import time_averages
-    from .sweep import designs, initial_states
+    from vibrojax.measures import time_averages
+    from vibrojax.sweep import designs, initial_states
 
     m, _ = designs(mass_ratio=np.geomspace(5.0, 1000.0, values))
     z0 = jnp.asarray(initial_states(FreeMassDrill(), ics)[:, None, :])
@@ -234,7 +222,7 @@ def main(argv=None):
     result = {"machine": machine, "impact_map": rows, "profile": prof}
     if not args.skip_pipeline:
         try:
-            from .transfer import pipeline_throughput  # noqa: F401
+            from vibrojax.transfer import pipeline_throughput  # noqa: F401
             result["pipeline"] = _pipeline()
             print("\npipeline:", json.dumps(result["pipeline"], indent=1))
         except (ImportError, AttributeError, TypeError) as exc:  # engine bench optional
@@ -300,9 +288,9 @@ def bench_engine(depths=(14, 20, 24), names=("henon", "leslie"), modes=None) -> 
     and Leslie maps in each box-map mode, beside CMGDB's Morse graph (padded corners) at
     the same depth when ``cmgdb`` is installed: first call (with compilation) and warm
     call, orbit points outside the covering, attractors found by default."""
-    from .boxes import Adaptive, Outer
-    from .setoriented import relative_attractor
-    from .transfer import attractors, transition_matrix
+    from vibrojax.boxes import Adaptive, Outer
+    from vibrojax.setoriented import relative_attractor
+    from vibrojax.transfer import attractors, transition_matrix
 
     modes = modes or {"sampled (64 Monte Carlo)": 64, "adaptive (<= 64)": Adaptive(64),
                       "outer, padded corners": Outer(), "outer, interval": Outer("interval")}
@@ -344,12 +332,13 @@ def _fmt_engine(r: dict) -> str:
 
 def _pipeline():
     """Whole-pipeline throughput on the drill (transition matrix incl. lookup/counting)."""
-    from .boxes import BoxGrid, BoxSet
-    from .models.free_mass import drill_map
-    from .transfer import pipeline_throughput
+    from vibrojax.boxes import BoxGrid, BoxSet
+    from vibrojax.transfer import pipeline_throughput
 
     model = FreeMassDrill()
-    f = drill_map(model)
+    # Images only, NaN on BUDGET / INVALID, impact_map's default budget and retry tiers;
+    # every test point of a box mapped (no admissible part), as the README's figure was measured.
+    f = Map(box_map(model, observables=False).fn, batched=True)
     grid = BoxGrid([0.0, 0.0, -0.4, -3.5], [2 * np.pi, 5e-3, 0.4, 1.5],
                    periodic=[True, False, False, False])
     boxes = BoxSet.full(grid, 12)

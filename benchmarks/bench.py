@@ -192,12 +192,21 @@ def main(argv=None):
                     help="leave out the engine comparison (run by default when cmgdb is "
                          "installed)")
     ap.add_argument("--depths", default="14,20,24", help="depths of --engine [14,20,24]")
+    ap.add_argument("--processes", action="store_true",
+                    help="only the engine in 1 and 2 local processes (vibrojax.launch)")
+    ap.add_argument("--mp-worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.mp_worker:
+        _mp_worker(args.mp_worker)
+        return
     os.makedirs(args.out, exist_ok=True)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, " \
               f"jax {jax.__version__} on {jax.devices()[0].platform}"
     if args.engine:
         _engine(args, machine)
+        return
+    if args.processes:
+        _processes(args, machine)
         return
     if not args.skip_sweep:
         print(f"parameter sweep (mass ratio 5..1000), machine: {machine}")
@@ -235,6 +244,80 @@ def main(argv=None):
     print(f"\nwritten: {args.out}/impact_map.md, {args.out}/impact_map.json")
     if not args.skip_engine and importlib.util.find_spec("CMGDB") is not None:
         _engine(args, machine)
+
+
+MP_HEADER = ("| processes | drill covering depth 14 (16 points), s | its transition matrix "
+             "(256 points), s | matrix test points/s | per process | launch wall, s |\n"
+             "|---|---|---|---|---|---|")
+
+
+def _mp_worker(path: str) -> None:
+    """One process of the --processes benchmark: warm timings of the drill's covering at
+    depth 14 and of its transition matrix; process 0 writes them to ``path``."""
+    from vibrojax import distributed
+    from vibrojax.drill_analysis import drill_grid
+    from vibrojax.setoriented import relative_attractor
+    from vibrojax.transfer import transition_matrix
+
+    distributed.initialize()
+    drill = box_map(FreeMassDrill())
+    boxes = relative_attractor(drill, drill_grid(), 14, 16, progress=False)
+
+    def covering():
+        return relative_attractor(drill, drill_grid(), 14, 16, progress=False)
+
+    def matrix():
+        return transition_matrix(drill, boxes, 256, progress=False)
+
+    times = {}
+    for name, fn in (("covering_s", covering), ("matrix_s", matrix)):
+        fn()  # compile
+        distributed.sync(name)
+        t0 = time.perf_counter()
+        fn()
+        distributed.sync(name + "_done")
+        times[name] = time.perf_counter() - t0
+    if distributed.is_writer():
+        with open(path, "w") as fh:
+            json.dump({**times, "boxes": len(boxes), "matrix_points": len(boxes) * 256,
+                       "processes": distributed.process_count()}, fh)
+
+
+def _processes(args, machine: str) -> None:
+    import sys
+    import tempfile
+
+    from vibrojax import launch
+
+    print(f"the engine in 1 and 2 local processes (gloo), machine: {machine}")
+    print(MP_HEADER)
+    rows = []
+    for n in (1, 2):
+        with tempfile.TemporaryDirectory() as d:
+            out = os.path.join(d, "times.json")
+            t0 = time.perf_counter()
+            rc = launch.launch([sys.executable, __file__, "--mp-worker", out], n, prefix=True)
+            wall = time.perf_counter() - t0
+            if rc != 0:
+                raise RuntimeError(f"the {n}-process benchmark failed (exit status {rc})")
+            with open(out) as fh:
+                r = json.load(fh)
+        r["wall_s"] = wall
+        r["points_per_s"] = r["matrix_points"] / r["matrix_s"]
+        rows.append(r)
+        print(_fmt_mp(r), flush=True)
+    with open(f"{args.out}/processes.json", "w") as fh:
+        json.dump({"machine": machine, "processes": rows}, fh, indent=1)
+    with open(f"{args.out}/processes.md", "w") as fh:
+        fh.write(f"machine: {machine}\n\n{MP_HEADER}\n" + "\n".join(_fmt_mp(r) for r in rows)
+                 + "\n")
+    print(f"written: {args.out}/processes.md, {args.out}/processes.json")
+
+
+def _fmt_mp(r) -> str:
+    return (f"| {r['processes']} | {r['covering_s']:.2f} | {r['matrix_s']:.2f} | "
+            f"{r['points_per_s'] / 1e3:.0f} k | {r['points_per_s'] / r['processes'] / 1e3:.0f} k | "
+            f"{r['wall_s']:.0f} |")
 
 
 def _engine(args, machine: str) -> None:

@@ -5,7 +5,7 @@ transfer operator or box graph -> attractors, Morse graph, basins, drilling meas
 See README.md and docs/contact_rules.md.
 """
 
-from . import classify, interval, io, maps, measures, morse, sweep, transient
+from . import classify, distributed, interval, io, maps, measures, morse, sweep, transient
 from .boxes import (
     Adaptive,
     BoxFaces,
@@ -80,6 +80,7 @@ __all__ = [
     "classify_attractors",
     "conditionally_invariant_measure",
     "density",
+    "distributed",
     "ensemble_lifetimes",
     "escape_rate",
     "find_period",

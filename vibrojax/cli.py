@@ -25,6 +25,7 @@ import hashlib
 import json
 import math
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -374,8 +375,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from vibrojax import distributed
+
+    # under `python -m vibrojax.launch -n N -- python -m vibrojax ...` (or a cluster's
+    # scheduler) the processes join; each computes the whole result, process 0 writes it
+    distributed.initialize()
     try:
-        written = args.run(args)
+        if distributed.is_writer():
+            written = args.run(args)
+        else:  # the other processes' copies of the files go to a scratch directory
+            with tempfile.TemporaryDirectory() as scratch:
+                if hasattr(args, "out"):
+                    args.out = scratch
+                args.run(args)
+            written = []
     except CLIError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

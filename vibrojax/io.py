@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from vibrojax import distributed
 from vibrojax.boxes import BoxGrid, BoxSet, Outer, PointStrategy, as_strategy, strategy_from_dict
 from vibrojax.setoriented import DEFAULT_CHUNK, Map, relative_attractor
 from vibrojax.transfer import TransferOperator
@@ -247,13 +248,46 @@ def checkpointed_attractor(
     completed step. Test points depend only on box key and depth, so the result equals that
     of an uninterrupted run. A checkpoint of another domain, test-point strategy or start
     raises ValueError (the map itself cannot be checked); so does one deeper than ``depth``.
+
+    In a multi-process run (:mod:`vibrojax.distributed`) process 0 alone reads and writes
+    the checkpoint and hands what it read to the others, so the path need not be on a
+    shared file system; every process returns the covering.
     """
     first = BoxSet.full(grid, 0) if start is None else start
     if not isinstance(first, BoxSet) or first.grid != grid:
         raise ValueError("start must be a BoxSet on the given grid")
     strategy = points if isinstance(points, Outer) else as_strategy(points)
     meta = {"algorithm": "relative_attractor", "start": _fingerprint(first)}
-    resumed = _resume(path, grid, strategy, first, depth)
+    resumed = _resume_on_writer(path, grid, strategy, first, depth)
+
+    def save(boxes: BoxSet) -> None:
+        if distributed.is_writer():
+            save_boxes(path, boxes, meta, points=strategy)
+
     return relative_attractor(
         f, grid, depth, points, start=first if resumed is None else resumed, progress=progress,
-        chunk=chunk, on_step=lambda boxes: save_boxes(path, boxes, meta, points=strategy))
+        chunk=chunk, on_step=save)
+
+
+def _resume_on_writer(path: PathLike, grid: BoxGrid, points: PointStrategy | Outer,
+                      start: BoxSet, depth: int) -> BoxSet | None:
+    """:func:`_resume` in process 0, its outcome (boxes, none, or the error) sent to all."""
+    if distributed.process_count() == 1:
+        return _resume(path, grid, points, start, depth)
+    saved, error = None, ""
+    if distributed.is_writer():
+        try:
+            saved = _resume(path, grid, points, start, depth)
+        except ValueError as e:
+            error = str(e)
+    writer = distributed.is_writer()
+    # process 0 contributes [found, depth] and its keys / message; the others nothing
+    head = np.asarray([[saved is not None, -1 if saved is None else saved.depth]] if writer
+                      else np.zeros((0, 2)), np.int64)
+    head = distributed.gather_concat(head)[0]
+    keys = distributed.gather_concat(saved.keys if saved is not None else np.zeros(0, np.int64))
+    text = distributed.gather_concat(np.frombuffer(error.encode(), np.uint8) if writer
+                                     else np.zeros(0, np.uint8))
+    if text.size:
+        raise ValueError(text.tobytes().decode())
+    return BoxSet(grid, int(head[1]), keys) if head[0] else None

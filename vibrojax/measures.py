@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import distributed
 from .models.free_mass import FreeMassDrill, ImpactInfo, Status, impact_map
 
 __all__ = [
@@ -255,6 +256,11 @@ def design_batch(model: FreeMassDrill, batch_shape: tuple[int, ...]):
     return dataclasses.replace(model, **flat), B, perm, D, E
 
 
+def _designs(models: FreeMassDrill, part: slice) -> FreeMassDrill:
+    """The designs ``part`` of a batch from :func:`design_batch` (fields of shape (D,))."""
+    return jax.tree_util.tree_map(lambda v: v[part], models)
+
+
 def _to_designs(z, B, perm, D, E):
     z = jnp.broadcast_to(z, tuple(B) + (4,))
     return jnp.transpose(z, perm + (len(B),)).reshape(D, E, 4)
@@ -269,16 +275,19 @@ def _from_designs(x, B, perm):
     return jnp.transpose(x, inv + tuple(range(len(B), len(B) + len(tail))))
 
 
-def _over_designs(fn, models, D):
-    """Apply fn(model, z (E, 4)) over D designs: vmap when D > 1 (one compiled call)."""
-    if D == 1:
+def _over_designs(fn, models, vectorize: bool):
+    """Apply fn(model, z (E, 4)) over the designs: vmapped when ``vectorize`` (one compiled
+    call), else for the one design. The choice follows the whole batch, not the part a
+    process maps: vmapped code rounds differently from unbatched code, and a design must
+    come out the same whichever part it is in."""
+    if not vectorize:
         one = jax.tree_util.tree_map(lambda v: v[0], models)
         return lambda z: jax.tree_util.tree_map(lambda a: a[None], fn(one, z[0]))
     return lambda z: jax.vmap(fn)(models, z)
 
 
-@functools.partial(jax.jit, static_argnames=("n_impacts", "discard", "budget"))
-def _averages(models, z, removal, n_impacts: int, discard: int, budget: int):
+@functools.partial(jax.jit, static_argnames=("n_impacts", "discard", "budget", "vectorize"))
+def _averages(models, z, removal, n_impacts: int, discard: int, budget: int, vectorize: bool):
     dt = z.dtype
 
     def one_design(model, z):
@@ -313,7 +322,7 @@ def _averages(models, z, removal, n_impacts: int, discard: int, budget: int):
             body, init, jnp.arange(discard + n_impacts, dtype=jnp.int32))
         return zf, sums, first_land, z_start
 
-    zf, sums, first_land, z_start = _over_designs(one_design, models, z.shape[0])(z)
+    zf, sums, first_land, z_start = _over_designs(one_design, models, vectorize)(z)
     return zf, sums, first_land, z_start
 
 
@@ -357,8 +366,13 @@ def time_averages(model: FreeMassDrill, z0, n_impacts: int, discard: int = 0, *,
     removal = RemovalModel() if removal is None else removal
     models, B, perm, D, E = design_batch(model, z0.shape[:-1])
     z = _to_designs(z0, B, perm, D, E)
-    zf, sums, first_land, z_start = _averages(models, z, removal, n_impacts, discard, budget)
-    back = functools.partial(_from_designs, B=B, perm=perm)
+    # in a multi-process run each process averages its share of the designs
+    zf, sums, first_land, z_start = distributed.split_map(
+        lambda part: _averages(_designs(models, part), z[part], removal, n_impacts, discard,
+                               budget, D > 1), D)
+    def back(a):
+        return _from_designs(jnp.asarray(a), B, perm)
+
     sums = _Sums(*(back(s) for s in sums))
     zf, z_start, first_land = back(zf), back(z_start), back(first_land)
     bshape = tuple(B)
@@ -429,8 +443,8 @@ class StepSamples(NamedTuple):
     status: jax.Array  #: `Status` codes
 
 
-@functools.partial(jax.jit, static_argnames=("n_keep", "discard", "budget"))
-def _samples(models, z, n_keep: int, discard: int, budget: int):
+@functools.partial(jax.jit, static_argnames=("n_keep", "discard", "budget", "vectorize"))
+def _samples(models, z, n_keep: int, discard: int, budget: int, vectorize: bool):
     def one_design(model, z):
         def step(z, _):
             zn, info = impact_map(model, z, budget=budget)
@@ -448,7 +462,7 @@ def _samples(models, z, n_keep: int, discard: int, budget: int):
         # scan stacks along axis 0: move the step axis after the states' axis
         return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, 1), out)
 
-    return _over_designs(one_design, models, z.shape[0])(z)
+    return _over_designs(one_design, models, vectorize)(z)
 
 
 def step_samples(model: FreeMassDrill, z0, n_keep: int, discard: int = 0, *,
@@ -458,5 +472,7 @@ def step_samples(model: FreeMassDrill, z0, n_keep: int, discard: int = 0, *,
     z0, n_keep, discard = _check_run_args(z0, n_keep, discard)
     models, B, perm, D, E = design_batch(model, z0.shape[:-1])
     z = _to_designs(z0, B, perm, D, E)
-    out = _samples(models, z, n_keep, discard, budget)
-    return StepSamples(*(_from_designs(a, B, perm) for a in out))
+    out = distributed.split_map(
+        lambda part: _samples(_designs(models, part), z[part], n_keep, discard, budget, D > 1),
+        D)
+    return StepSamples(*(_from_designs(jnp.asarray(a), B, perm) for a in out))

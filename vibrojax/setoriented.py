@@ -12,10 +12,11 @@ covering ``Q^(i)`` (Eq. (38)), repeating
 The image of a box is represented by the images of test points (footnote 1 of the paper:
 forward images, no inverse map needed), or enclosed by a rectangle (:class:`OuterBoxMap`,
 for an :class:`~vibrojax.boxes.Outer` description; :func:`box_map` picks the kind). The
-sampled work is done by :class:`BoxMap`: it jits ``f``
-(vmapped, unless ``f`` is a batched map, see below), streams the test points through in
-chunks of bounded size, shards each chunk over all JAX devices, turns the images into box
-keys on the device and drops non-finite images and images outside the domain (key ``-1``).
+sampled work is done by :class:`BoxMap`: it jits ``f`` (vmapped, unless ``f`` is a batched
+map, see below), streams the test points through in chunks of bounded size, shards each
+chunk over the local JAX devices (several processes split the boxes among them:
+:mod:`vibrojax.distributed`), turns the images into box keys on the device and drops
+non-finite images and images outside the domain (key ``-1``).
 
 Maps
 ----
@@ -57,6 +58,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
+from vibrojax import distributed
 from vibrojax.boxes import (
     Adaptive,
     BoxGrid,
@@ -210,9 +212,11 @@ class BoxMap:
             the device count; collections of at most ``batch / 64`` (``batch / 8``) boxes
             run in batches of that size instead (see ``BATCH_CLASSES``).
 
-    A chunk of box keys is laid out on a 1-D mesh over ``jax.devices()``; every lane's
-    result depends only on its box key, depth and test point, so results are identical
-    for any number of devices and any chunk size. The compiled kernel is cached per
+    A chunk of box keys is laid out on a 1-D mesh over the process's local devices; in a
+    multi-process run each process maps its share of the boxes (:mod:`vibrojax.distributed`)
+    and the results are gathered. Every lane's result depends only on its box key, depth
+    and test point, so results are identical for any number of devices and processes and
+    any chunk size. The compiled kernel is cached per
     ``(f, grid, points)`` (and batch shape), so later calls with the same map (another depth, a
     resumed run, a transition matrix after a covering) do not compile it again.
     """
@@ -236,7 +240,7 @@ class BoxMap:
         if isinstance(self.points, Outer):
             raise ValueError("an Outer box map is an OuterBoxMap (see box_map)")
         self.k = self.points.count(n)
-        devices = jax.devices()
+        devices = jax.local_devices()  # each process maps its share on its own devices
         self.n_devices = len(devices)
         per_call = -(-int(chunk) // self.k)
         self.batch = self._round(per_call)
@@ -261,7 +265,8 @@ class BoxMap:
         self, boxes: BoxSet
     ) -> Iterator[tuple[int, int, jax.Array, jax.Array]]:
         """Yield ``(start, m, keys, stats)``: the image keys ``(b, k)`` (on the device, ``b``
-        from :meth:`batch_for`) of the test points of ``boxes.keys[start:start + m]``; rows
+        from :meth:`batch_for`) of the test points of ``boxes.keys[start:start + m]``, for
+        this process's share of ``boxes`` (all of them in a one-process run); rows
         ``>= m`` are padding (``-1``). ``stats`` ``(b, m_obs + 1)`` holds per box the sums
         of the observables over the admissible test points with finite values, and their
         number in the last column (``m_obs = len(self.observables)``).
@@ -280,10 +285,11 @@ class BoxMap:
             self.grid.width(d),
             np.asarray(d, dtype=dt),
         )
-        B = self.batch_for(len(boxes))
+        mine = distributed.share(len(boxes))
+        B = self.batch_for(mine.stop - mine.start)
         pending = None
-        for start in range(0, len(boxes), B):
-            part = boxes.keys[start : start + B]
+        for start in range(mine.start, mine.stop, B):
+            part = boxes.keys[start : min(start + B, mine.stop)]
             m = part.size
             keys = np.full(B, part[0], dtype=dt)
             keys[:m] = part
@@ -308,12 +314,12 @@ class BoxMap:
             mark = jnp.zeros((1 << boxes.depth) + 1, dtype=bool)
             for _, _, tk, _ in self.image_chunks(boxes):
                 mark = _mark_dense(mark, tk)
-            return np.asarray(mark)[boxes.keys]
+            return distributed.gather_any(np.asarray(mark)[boxes.keys])
         table = lookup_table(boxes)
         hit = jnp.zeros(table.size, dtype=bool)
         for _, _, tk, _ in self.image_chunks(boxes):
             hit = _mark(hit, table, tk)
-        return np.asarray(hit)[: len(boxes)]
+        return distributed.gather_any(np.asarray(hit)[: len(boxes)])
 
     def image_keys(self, boxes: BoxSet) -> np.ndarray:
         """Sorted unique keys of all boxes hit by the images of ``boxes``."""
@@ -322,7 +328,7 @@ class BoxMap:
             s = np.asarray(_sort(tk)).astype(np.int64)
             first = np.concatenate([[True], s[1:] != s[:-1]])
             parts.append(s[first & (s >= 0)])
-        return unique_keys(np.concatenate(parts))
+        return unique_keys(distributed.gather_concat(unique_keys(np.concatenate(parts))))
 
 
 #: Sampled selection steps at depths up to this flag the image boxes in a dense table of
@@ -370,7 +376,7 @@ class OuterBoxMap:
         if mode.bound == "interval" and (f.batched or f.observables or f.admissible is not None):
             raise ValueError("bound='interval' needs a plain point map (n,) -> (n,)")
         per_box = 1 if mode.bound == "interval" else mode.k**n
-        self.n_devices = len(jax.devices())
+        self.n_devices = len(jax.local_devices())
         b = max(1, -(-int(chunk) // per_box))
         self.batch = -(-b // self.n_devices) * self.n_devices
         self._kernel = _compiled_outer(f, grid, mode)
@@ -378,7 +384,8 @@ class OuterBoxMap:
     def rects(self, boxes: BoxSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per box of ``boxes``: the first cell index ``(N, n)`` of its image rectangle,
         the rectangle's extent in cells ``(N, n)`` (0 for an empty image), and whether the
-        enclosure reaches outside the domain ``(N,)``."""
+        enclosure reaches outside the domain ``(N,)``. In a multi-process run each process
+        encloses its share of the boxes and the rectangles are gathered."""
         if boxes.grid != self.grid:
             raise ValueError(f"boxes live on {boxes.grid!r}, the map on {self.grid!r}")
         check_device_depth(boxes.depth)
@@ -386,7 +393,8 @@ class OuterBoxMap:
         d = boxes.depth
         params = (self.grid.shifts(d).astype(dt), self.grid.cells(d).astype(dt),
                   self.grid.width(d), self.points.interpolation_error(self.grid.width(d)))
-        n, N = self.grid.ndim, len(boxes)
+        mine = distributed.share(len(boxes))
+        n, N = self.grid.ndim, mine.stop - mine.start
         # small collections run in smaller power-of-two batches (each compiles once)
         B = min(self.batch, max(MIN_TABLE, 1 << max(N - 1, 1).bit_length()))
         first = np.zeros((N, n), np.int64)
@@ -394,14 +402,14 @@ class OuterBoxMap:
         out = np.zeros(N, bool)
         pending = []
         for start in range(0, N, B):
-            part = boxes.keys[start : start + B]
+            part = boxes.keys[mine.start + start : mine.start + min(start + B, N)]
             keys = np.full(B, part[0] if part.size else 0, dtype=dt)
             keys[: part.size] = part
             pending.append((start, part.size, self._kernel(jnp.asarray(keys), *params)))
         for start, m, res in pending:
             lo, e, o = (np.asarray(a)[:m] for a in res)
             first[start : start + m], ext[start : start + m], out[start : start + m] = lo, e, o
-        return first, ext, out
+        return tuple(distributed.gather_concat(a) for a in (first, ext, out))
 
     def cells(self, boxes: BoxSet) -> Iterator[tuple[int, int, np.ndarray]]:
         """Yield ``(r0, r1, keys)``: the keys of the cells met by the image rectangles of

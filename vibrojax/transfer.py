@@ -38,6 +38,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 from tqdm.auto import tqdm
 
+from vibrojax import distributed
 from vibrojax.boxes import BoxSet, Outer, PointStrategy, device_key_dtype, touching_groups
 from vibrojax.setoriented import (
     DEFAULT_CHUNK,
@@ -220,7 +221,9 @@ def transition_matrix(
     rows, cols, vals = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
     n_points = np.full(n, boxmap.k, dtype=np.int64)
     stats = np.zeros((n, len(boxmap.observables) + 1))
-    with tqdm(total=n, desc="transition matrix", unit="box", disable=not progress) as bar:
+    mine = distributed.share(n)  # this process's rows (all of them in a one-process run)
+    with tqdm(total=mine.stop - mine.start, desc="transition matrix", unit="box",
+              disable=not progress) as bar:
         for start, m, tk, st in boxmap.image_chunks(boxes):
             if boxmap.observables:
                 stats[start : start + m] = np.asarray(st)[:m]
@@ -233,9 +236,11 @@ def transition_matrix(
             inside = boxmap.k - outside
             n_points[start : start + m] = np.where(inside > 0, inside, boxmap.k)
             bar.update(m)
-    counts = sp.csr_matrix(
-        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
-    )
+    # every process ends with all rows: triplets and per-box rows gathered in process order
+    rows, cols, vals = (distributed.gather_concat(np.concatenate(a)) for a in (rows, cols, vals))
+    n_points = distributed.gather_concat(n_points[mine])
+    stats = distributed.gather_concat(stats[mine])
+    counts = sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
     if not boxmap.observables:
         return TransferOperator(boxes, counts, n_points, boxmap.points)
     observed = stats[:, -1].astype(np.int64)
@@ -708,7 +713,8 @@ def pipeline_throughput(
     t_pipe = best(lambda: transition_matrix(f, boxes, points, chunk=chunk, progress=False))
     n = boxes.grid.ndim
     b = boxmap.batch_for(len(boxes))
-    sharding = NamedSharding(Mesh(np.array(jax.devices()), ("points",)), PartitionSpec("points"))
+    sharding = NamedSharding(Mesh(np.array(jax.local_devices()), ("points",)),
+                             PartitionSpec("points"))
     dt = device_key_dtype()
     d = boxes.depth
     params = (boxes.grid.shifts(d).astype(dt), boxes.grid.cells(d).astype(dt),

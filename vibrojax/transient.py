@@ -49,6 +49,7 @@ import numpy as np
 from jax import lax
 from scipy import stats
 
+from vibrojax import distributed
 from vibrojax import drill_analysis as da
 from vibrojax.boxes import BoxGrid, BoxSet, MonteCarlo
 from vibrojax.models.free_mass import FreeMassDrill, Status, impact_map
@@ -322,8 +323,10 @@ def ensemble_lifetimes(model: FreeMassDrill, z0, max_impacts: int, *, chunk: int
     if chunk < 1 or budget < 1:
         raise ValueError(f"ensemble_lifetimes: need chunk >= 1 and budget >= 1, got {chunk}, "
                          f"{budget}")
-    h = _drive(model, z0, int(max_impacts), int(chunk), int(budget), _ABSORB, progress,
-               "transient")
+    # in a multi-process run each process drives its share of the orbits
+    h = distributed.split_map(
+        lambda part: _drive(model, z0[part], int(max_impacts), int(chunk), int(budget), _ABSORB,
+                            progress, "transient"), z0.shape[0])
     absorbed = h["landings"] > 0
     return Lifetimes(
         impacts=h["steps"], time=np.where(absorbed, h["land_time"], h["flight"]),

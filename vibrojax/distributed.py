@@ -1,0 +1,209 @@
+"""Several processes, one result: the engine's share of the work and the host-side gathers.
+
+A multi-process JAX program (``jax.distributed``) runs the same Python code in every
+process; each sees its own *local* devices. The engine splits its work by process: the
+boxes of a collection (:func:`share`) for coverings, transition matrices and box graphs,
+the designs of a sweep and the lanes of an ensemble. Each process maps its share on its
+local devices; the host-side results (hit flags, matrix triplets, per-box rows, sweep
+tables) are then gathered with JAX's multi-host utilities, so that every process ends
+with the same result. Every lane's result depends only on its own inputs (a box's test
+points on its key and depth), so the result equals the one-process result exactly.
+
+With one process every function here is the identity and no collective is called.
+
+Starting the processes: :func:`initialize` (called by the CLI; call it first in your own
+scripts) joins the processes named by ``VIBROJAX_COORDINATOR``,
+``VIBROJAX_NUM_PROCESSES`` and ``VIBROJAX_PROCESS_ID`` (set by ``python -m
+vibrojax.launch -n N -- COMMAND``); without them, on a cluster, ``jax.distributed``'s own
+detection (SLURM, Open MPI, …) with ``cluster=True`` or ``VIBROJAX_CLUSTER=1``; else it
+does nothing. On CPU the
+processes exchange data through gloo.
+
+Writing results: every process holds the result; :func:`is_writer` is true in process 0
+only, which alone writes files (checkpoints, saved results).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+
+__all__ = [
+    "CLUSTER_ENV",
+    "COORDINATOR_ENV",
+    "NUM_PROCESSES_ENV",
+    "PROCESS_ID_ENV",
+    "block",
+    "gather_any",
+    "gather_concat",
+    "gather_sum",
+    "initialize",
+    "is_writer",
+    "process_count",
+    "process_index",
+    "share",
+    "split_map",
+    "sync",
+]
+
+#: Environment variables that name the processes of a run (set by ``vibrojax.launch``).
+COORDINATOR_ENV = "VIBROJAX_COORDINATOR"
+CLUSTER_ENV = "VIBROJAX_CLUSTER"
+NUM_PROCESSES_ENV = "VIBROJAX_NUM_PROCESSES"
+PROCESS_ID_ENV = "VIBROJAX_PROCESS_ID"
+#: Seconds a process waits for the others (and the coordinator) before it gives up.
+DEFAULT_TIMEOUT = 120
+
+
+def _env_int(name: str) -> int:
+    text = os.environ[name]
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"{name}={text!r} is not an integer") from None
+
+
+def initialize(*, cluster: bool = False, timeout: int = DEFAULT_TIMEOUT) -> bool:
+    """Join the processes of a multi-process run; True if this is one (more than one
+    process), False for a single process.
+
+    With ``VIBROJAX_COORDINATOR`` (``host:port``), ``VIBROJAX_NUM_PROCESSES`` and
+    ``VIBROJAX_PROCESS_ID`` set, joins them (``jax.distributed.initialize``); with
+    ``cluster=True`` (or ``VIBROJAX_CLUSTER=1``) and no such variables, lets JAX detect the
+    cluster (SLURM, Open MPI, …). Otherwise does nothing. Call it before any other JAX work. A coordinator that does
+    not answer within ``timeout`` seconds raises RuntimeError naming its address.
+    """
+    if jax.distributed.is_initialized():
+        return jax.process_count() > 1
+    if COORDINATOR_ENV in os.environ:
+        address = os.environ[COORDINATOR_ENV]
+        n, rank = _env_int(NUM_PROCESSES_ENV), _env_int(PROCESS_ID_ENV)
+        if n < 1 or not 0 <= rank < n:
+            raise ValueError(f"process id {rank} is not in [0, {n}) "
+                             f"({NUM_PROCESSES_ENV}, {PROCESS_ID_ENV})")
+        if ":" not in address:
+            raise ValueError(f"{COORDINATOR_ENV}={address!r} must be host:port")
+        kwargs = {"coordinator_address": address, "num_processes": n, "process_id": rank}
+        if rank > 0:  # JAX's runtime aborts the process on a missing coordinator: ask first
+            _wait_for_coordinator(address, timeout)
+    elif cluster or os.environ.get(CLUSTER_ENV) == "1":
+        address, kwargs = "the cluster's coordinator", {}
+    else:
+        return False
+    # CPU devices exchange data through gloo (the setting does not touch other backends;
+    # reading the backend here would initialise it too early)
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        jax.distributed.initialize(initialization_timeout=int(timeout), **kwargs)
+    except Exception as e:  # the runtime raises XlaRuntimeError / RuntimeError subclasses
+        raise RuntimeError(
+            f"vibrojax.distributed: could not join the run through {address} within "
+            f"{timeout} s: {e}"
+        ) from e
+    return jax.process_count() > 1
+
+
+def _wait_for_coordinator(address: str, timeout: float) -> None:
+    """Return once a TCP connection to ``host:port`` succeeds; RuntimeError naming the
+    address after ``timeout`` seconds of refused or failing attempts."""
+    host, _, port = address.rpartition(":")
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with socket.create_connection((host, int(port)), timeout=1.0):
+                return
+        except OSError as e:
+            if time.monotonic() >= deadline:
+                raise RuntimeError(
+                    f"vibrojax.distributed: no coordinator answers at {address} within "
+                    f"{timeout} s ({e}); is process 0 running, and is the address right?"
+                ) from None
+            time.sleep(0.2)
+
+
+def process_count() -> int:
+    """Number of processes of the run (1 without ``jax.distributed``)."""
+    return jax.process_count()
+
+
+def process_index() -> int:
+    """This process's index in ``[0, process_count())``."""
+    return jax.process_index()
+
+
+def is_writer() -> bool:
+    """Whether this process writes files (process 0)."""
+    return jax.process_index() == 0
+
+
+def block(n: int, p: int, r: int) -> slice:
+    """Block ``r`` of ``n`` items split into ``p`` contiguous blocks, ``[r n / p, (r + 1) n /
+    p)``: the blocks tile ``range(n)`` in order and differ in size by at most one (any
+    ``n``, also ``n < p``: then some are empty)."""
+    return slice(r * n // p, (r + 1) * n // p)
+
+
+def share(n: int) -> slice:
+    """This process's block of ``n`` items (:func:`block` of the process index)."""
+    return block(n, jax.process_count(), jax.process_index())
+
+
+def _allgather(x: np.ndarray) -> np.ndarray:
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=False))
+
+
+def gather_concat(x: np.ndarray) -> np.ndarray:
+    """The processes' arrays concatenated along axis 0 in process order (their lengths may
+    differ; the other dimensions and the dtype must agree)."""
+    x = np.asarray(x)
+    if jax.process_count() == 1:
+        return x
+    sizes = _allgather(np.asarray([x.shape[0]], np.int64))[:, 0]
+    top = int(sizes.max())
+    padded = np.zeros((max(top, 1),) + x.shape[1:], x.dtype)
+    padded[: x.shape[0]] = x
+    parts = _allgather(padded)
+    return np.concatenate([parts[i, : sizes[i]] for i in range(len(sizes))], axis=0)
+
+
+def gather_sum(x: np.ndarray) -> np.ndarray:
+    """The sum over processes of equal-shaped arrays."""
+    x = np.asarray(x)
+    return x if jax.process_count() == 1 else _allgather(x).sum(axis=0, dtype=x.dtype)
+
+
+def gather_any(x: np.ndarray) -> np.ndarray:
+    """Elementwise OR over processes of equal-shaped boolean arrays."""
+    x = np.asarray(x, dtype=bool)
+    return x if jax.process_count() == 1 else _allgather(x).any(axis=0)
+
+
+def split_map(fn: Callable[[slice], Any], n: int) -> Any:
+    """``fn(items)`` over ``n`` items split among the processes, gathered: ``fn`` takes a
+    slice of ``range(n)`` and returns a pytree of arrays whose leading axis runs over those
+    items; every process gets the pytree for all ``n`` items (as NumPy arrays when there
+    are several processes). A process whose share is empty runs ``fn`` on the first item
+    and drops it, so that every process compiles and calls the same collectives."""
+    if jax.process_count() == 1:
+        return fn(slice(0, n))
+    mine = share(n)
+    empty = mine.start == mine.stop
+    leaves, tree = jax.tree_util.tree_flatten(fn(slice(0, 1) if empty else mine))
+    parts = [np.asarray(x)[:0] if empty else np.asarray(x) for x in leaves]
+    return jax.tree_util.tree_unflatten(tree, [gather_concat(x) for x in parts])
+
+
+def sync(name: str) -> None:
+    """Wait until every process reaches this point (no-op for one process)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)

@@ -90,6 +90,7 @@ class Mutant:
 
 
 FM = "vibrojax/models/free_mass.py"
+LEG_IDENTITY = "tests/test_map.py::test_momentum_identity_on_resting_and_stack_legs"
 IDENTITY = ("tests/test_measures.py::"
             "test_impulse_rate_is_the_momentum_identity_with_its_boundary_term")
 MUTANTS: tuple[Mutant, ...] = (
@@ -151,12 +152,12 @@ MUTANTS: tuple[Mutant, ...] = (
     Mutant("rest-support-impulse-dropped",
            "deflector support impulse mg·dt of the resting ball not counted (momentum identity)",
            FM, "k.eps_g * h, 0.0)", "0.0 * h, 0.0)",
-           (IDENTITY,)),
+           (LEG_IDENTITY, IDENTITY)),
     Mutant("stack-impulse-term-dropped",
            "stack-contact impulse loses the oscillator's momentum change −μA(sin φ_r − sin φ)",
            FM, "imp_stack = (eg + mu * (eg + a)) * dstack - mu * A * (s_l - sph)",
            "imp_stack = (eg + mu * (eg + a)) * dstack",
-           (IDENTITY,)),
+           (LEG_IDENTITY, IDENTITY)),
     Mutant("deflector-energy-law",
            "energy per deflector impact ½(1−α2)v² instead of ½(1−α2²)v²",
            FM, "0.5 * (1.0 - k.a2 * k.a2) * vin * vin", "0.5 * (1.0 - k.a2) * vin * vin",

@@ -91,6 +91,29 @@ def test_momentum_identity_every_leg(model, orbit):
     np.testing.assert_allclose(imp, rhs, rtol=1e-10, atol=1e-10 * np.abs(imp).max())
 
 
+def test_momentum_identity_on_resting_and_stack_legs(model):
+    """The same identity per leg on the hopping regime: from stack releases the tip hops on
+    the resting ball (support impulse while it rests) and lands plastically (stack
+    contact up to the next release), legs the seed's orbit does not reach."""
+    mu, g, a = 200.0, 9.81, 10.0
+    phases = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)
+    z = jnp.asarray(vj.drill_analysis.release_states(model, phases))
+    landed = resting = 0
+    for _ in range(6):
+        zn, info = vj.impact_map(model, z)
+        st = np.asarray(info.status)
+        ok = (st != Status.BUDGET) & (st != Status.INVALID)
+        Z0, Z1 = np.asarray(z)[ok], np.asarray(zn)[ok]
+        T = np.asarray(info.flight_time)[ok]
+        rhs = ((1 + mu) * g + mu * a) * T + (Z1[:, 3] + mu * Z1[:, 2]) - (Z0[:, 3] + mu * Z0[:, 2])
+        imp = np.asarray(info.deflector_impulse)[ok]
+        np.testing.assert_allclose(imp, rhs, rtol=1e-10, atol=1e-10 * np.abs(imp).max())
+        landed += int(np.sum(st == Status.LANDED))
+        resting += int(np.sum(np.isfinite(np.asarray(info.rest_time))[ok]))
+        z = zn
+    assert landed > 50 and resting > 50  # the legs in question were exercised
+
+
 @pytest.mark.parametrize("mu", [10.0, 200.0])
 def test_mean_impulse_rate_identity(mu):
     """Time average over a long orbit: (1+μ)g + μ F_A/M within 1% (physics.md)."""

@@ -370,6 +370,7 @@ def time_averages(model: FreeMassDrill, z0, n_impacts: int, discard: int = 0, *,
     zf, sums, first_land, z_start = distributed.split_map(
         lambda part: _averages(_designs(models, part), z[part], removal, n_impacts, discard,
                                budget, D > 1), D)
+
     def back(a):
         return _from_designs(jnp.asarray(a), B, perm)
 

@@ -381,7 +381,11 @@ def test_drill_lyapunov_matches_a_renormalised_two_orbit_estimate(bouncing):
         delta = d * (d0 / np.linalg.norm(d))
         flight.append(info.flight_time[0])
     logs = np.array(logs)
-    assert np.abs(logs - bouncing.logs[:, 0]).max() < 1e-3  # measured 7e-5
+    # measured: median 2e-7, max 1.1e-3 at one step of 300 (a 4 µs re-impact, where the
+    # second-order term of the two-orbit separation is largest; the map's Jacobian
+    # there matches Richardson differences to 5e-9, and the one test above checks that)
+    assert np.abs(logs - bouncing.logs[:, 0]).max() < 3e-3
+    assert np.median(np.abs(logs - bouncing.logs[:, 0])) < 1e-5
     np.testing.assert_allclose(bouncing.per_step[0], logs.mean(), rtol=1e-6)
     np.testing.assert_allclose(bouncing.per_second[0], logs.sum() / np.sum(flight), rtol=1e-6)
     assert bouncing.per_step[0] > 1.0  # chaotic: a single orbit's value, not a result

@@ -38,7 +38,9 @@ from jax import lax
 __all__ = [
     "contact_step",
     "first_positive_root",
+    "implicit_root",
     "materialize",
+    "parabola_cosine",
     "safe_step",
     "shift_trig",
     "sin_minus_x",
@@ -144,3 +146,33 @@ def materialize(fn, args, one):
         return i + 1, a, fn(*a)
 
     return lax.while_loop(lambda c: c[0] < one, body, (jnp.zeros((), one.dtype), args, zeros))[2]
+
+
+def parabola_cosine(s, c0, c1, c2, amp, phi):
+    """The gap function (*) in absolute form: c0 + c1 s + c2 s² − amp cos(φ + s)."""
+    return c0 + s * (c1 + c2 * s) - amp * jnp.cos(phi + s)
+
+
+@jax.custom_jvp
+def implicit_root(s, c0, c1, c2, amp, phi):
+    """A root s of ``parabola_cosine(·, c0, c1, c2, amp, phi)``, found by the certified
+    march, as a differentiable function of the coefficients.
+
+    The value is ``s`` itself (the march's root; no tangent flows through ``s``). The
+    derivative is the implicit function theorem's, ds = −(∂g/∂(c, amp, φ) · d(c, amp, φ))
+    / g'(s), not a derivative of the iterations; it grows like 1/g'(s) towards a tangency
+    (grazing: g'(s) → 0) and is ±inf or NaN at an exact one. The tangent rule is linear
+    in the coefficients' tangents, so reverse mode (jax.grad) works through it.
+    Callers give lanes without a root benign coefficients (e.g. c1 = −1, the rest 0) so
+    that 1/g'(s) stays finite there.
+    """
+    return s
+
+
+@implicit_root.defjvp
+def _implicit_root_jvp(primals, tangents):
+    s, _c0, c1, c2, amp, phi = primals
+    _, dc0, dc1, dc2, damp, dphi = tangents
+    slope = c1 + 2.0 * c2 * s + amp * jnp.sin(phi + s)
+    g_dot = dc0 + s * (dc1 + dc2 * s) - damp * jnp.cos(phi + s) + amp * jnp.sin(phi + s) * dphi
+    return s, -g_dot / slope

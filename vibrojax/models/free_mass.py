@@ -23,9 +23,18 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
-from ..events import contact_step, materialize, safe_step, shift_trig, taylor_shift
+from ..events import (
+    contact_step,
+    implicit_root,
+    materialize,
+    parabola_cosine,
+    safe_step,
+    shift_trig,
+    taylor_shift,
+)
 
 __all__ = [
     "CHATTER_MARGIN",
@@ -457,11 +466,42 @@ def _opaque_one(x):
     return 1 + jnp.minimum(jnp.isnan(x0).astype(jnp.int32), 0)
 
 
-def start_legs(k: _Consts, z):
+class _Start(NamedTuple):
+    """The step's starting quantities (dimensionless), shared by the root finder and the
+    differentiable replay (`_replay`)."""
+
+    ph: jax.Array  #: phase in [0, 2π)
+    cph: jax.Array  #: cos φ
+    sph: jax.Array  #: sin φ
+    X: jax.Array  #: oscillator centre
+    Vx: jax.Array  #: its velocity (after the plastic fix of a slightly closing contact)
+    Vy: jax.Array  #: the ball's velocity (likewise)
+    U: jax.Array  #: tip height = ball height, clipped at 0
+    p: jax.Array  #: tip velocity Vx + A sin φ
+    r: jax.Array  #: opening relative velocity p − Vy, clipped at 0
+    valid: jax.Array  #: finite and within the contact conditions
+    carry: jax.Array  #: the ball sticks to the tip (a carry leg starts)
+    squeeze: jax.Array  #: the state is already a pinch
+    resting: jax.Array  #: the ball lies on the deflector (a rest leg starts)
+    D: jax.Array  #: the ball's speed at its first deflector impact (Eq. 28)
+    sw: jax.Array  #: time to that impact
+    pc: jax.Array  #: velocity of the carried pair (plastic contact)
+    t_rel: jax.Array  #: time to the carry's release (inf: never)
+    vtiny: jax.Array  #: rounding level of the velocities
+
+
+def _sqrt_pos(x):
+    """sqrt(x) for x ≥ 0 whose derivative is finite (zero) at x = 0, so that a lane that
+    does not use the root cannot put 0·∞ into a reverse-mode gradient."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def _start_state(k: _Consts, z, cph, sph) -> _Start:
+    """The contact conditions and closed-form times at the start of a step (pure
+    elementwise code, differentiable; ``cph, sph`` = cos, sin of the phase)."""
     ph = jnp.mod(z[..., 0], TWO_PI)
     X, Vx, Vy = z[..., 1], z[..., 2], z[..., 3]
-    one = _opaque_one(z)
-    cph, sph = materialize(lambda p: (jnp.cos(p), jnp.sin(p)), (ph,), one)
     U = X - k.A * cph
     p = Vx + k.A * sph
     r = p - Vy
@@ -483,16 +523,30 @@ def start_legs(k: _Consts, z):
     # instantaneous pinch from the current velocities (resolved per lane later).
     vtiny = 8 * k.eps * (1 + jnp.abs(Vx) + jnp.abs(Vy))
     squeeze = valid & ~carry & (U <= SQUEEZE_HEIGHT) & (Vy < -vtiny)
+    # A ball lying on the deflector (U = 0, Vy = 0: a stack release) starts at rest.
+    resting = ~carry & ~squeeze & (U <= tol_u) & (jnp.abs(Vy) <= vtiny)
     # In flight: deflector time (Eq. 28, stable form) and incoming speed.
-    D = jnp.sqrt(Vy * Vy + 2.0 * k.eps_g * U)
+    D = _sqrt_pos(Vy * Vy + 2.0 * k.eps_g * U)
     sw = jnp.where(Vy > 0, (Vy + D) / k.eps_g, 2.0 * U / jnp.where(D - Vy > 0, D - Vy, 1.0))
     # Carried: plastic contact, then release where A cos φ rises through a.
     pc = (Vy + k.mu * p) / (1.0 + k.mu)
     ratio = k.a / jnp.where(k.A > 0, k.A, 1.0)
-    ph_rel = TWO_PI - jnp.arccos(jnp.clip(ratio, -1.0, 1.0))
-    t_rel = jnp.where((k.A > 0) & (ratio < 1.0), jnp.mod(ph_rel - ph, TWO_PI), jnp.inf)
-    # A ball lying on the deflector (U = 0, Vy = 0: a stack release) starts at rest.
-    resting = ~carry & ~squeeze & (U <= tol_u) & (jnp.abs(Vy) <= vtiny)
+    inside = jnp.abs(ratio) < 1.0  # (arccos clipped without an infinite derivative)
+    acos = jnp.where(inside, jnp.arccos(jnp.where(inside, ratio, 0.0)),
+                     jnp.where(ratio <= -1.0, math.pi, 0.0))
+    t_rel = jnp.where((k.A > 0) & (ratio < 1.0), jnp.mod(TWO_PI - acos - ph, TWO_PI), jnp.inf)
+    return _Start(ph, cph, sph, X, Vx, Vy, U, p, r, valid, carry, squeeze, resting, D, sw, pc,
+                  t_rel, vtiny)
+
+
+def start_legs(k: _Consts, z):
+    one = _opaque_one(z)
+    cph, sph = materialize(lambda p: (jnp.cos(p), jnp.sin(p)), (jnp.mod(z[..., 0], TWO_PI),),
+                           one)
+    st = _start_state(k, z, cph, sph)
+    ph, U, Vy, p, r, carry, squeeze, resting = st.ph, st.U, st.Vy, st.p, st.r, st.carry, \
+        st.squeeze, st.resting
+    vtiny, valid, D, sw, pc, t_rel = st.vtiny, st.valid, st.D, st.sw, st.pc, st.t_rel
     zero = jnp.zeros_like(ph)
     kind = jnp.where(carry, Leg.CARRY, jnp.where(resting, Leg.REST, Leg.FLIGHT)).astype(jnp.int32)
     g0 = jnp.where(carry, U, zero)
@@ -511,7 +565,7 @@ def start_legs(k: _Consts, z):
         done=~valid | squeeze,
         outcome=jnp.where(squeeze, LegEnd.SQUEEZE, LegEnd.NONE).astype(jnp.int32),
         iters=jnp.zeros(ph.shape, jnp.int32))
-    zc = jnp.stack([z[..., 0], X, Vx, Vy], axis=-1)
+    zc = jnp.stack([z[..., 0], st.X, st.Vx, Vy], axis=-1)
     return c, valid, carry, squeeze, p, zc
 
 
@@ -846,25 +900,32 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 8,
     under jit, vmap and grad (prefer passing a batch: under an outer vmap every
     lane pays the retry budgets).
     """
+    return _impact_map(model, z, budget, retry)
+
+
+def _flatten_input(model: FreeMassDrill, z):
     z = jnp.asarray(z)
     if z.shape[-1:] != (4,):
         raise ValueError(f"impact_map: z must have shape (..., 4), got {z.shape}")
     if not jnp.issubdtype(z.dtype, jnp.floating):
         z = z.astype(jnp.result_type(float))
     dt = z.dtype
-    batch = z.shape[:-1]
     zf = z.reshape(-1, 4)
     # Rescale to dimensionless (φ, X, Vx, Vy).
     ell, _, vel = (jnp.asarray(v, dt) for v in model.scales())
     zd = jnp.stack([zf[:, 0], zf[:, 1] / ell, zf[:, 2] / vel, zf[:, 3] / vel], axis=-1)
-    k = map_constants(model, dt)
-    c, valid, carry, squeeze, p0, zd = start_legs(k, zd)
-    c = run_legs(k, c, budget)
-    for extra, frac in retry:
-        c = _retry(k, c, extra, max(1, math.ceil(frac * zf.shape[0])))
-    m = max(1, math.ceil(retry[0][1] * zf.shape[0])) if retry else 1
-    pinch, ok = _pinches(k, c, squeeze, zd[:, 3], p0, m, model.pinch_rule)
-    c = c._replace(done=c.done & ok)
+    return zf, zd, map_constants(model, dt), z.shape[:-1]
+
+
+def _squeeze_buffer(retry: tuple, n: int) -> int:
+    return max(1, math.ceil(retry[0][1] * n)) if retry else 1
+
+
+def _output(model: FreeMassDrill, k: _Consts, zf, zd, c: _Carry, valid, carry, pinch, batch):
+    """The next state and info in SI units, shaped like the input (shared by the root
+    finder's path and the replay)."""
+    dt = zf.dtype
+    ell, _, vel = (jnp.asarray(v, dt) for v in model.scales())
     zn, info = _finish(k, zd, c, valid, carry, pinch)
     tscale = 1.0 / model.omega
     zn = jnp.stack([zn[:, 0], zn[:, 1] * ell, zn[:, 2] * vel, zn[:, 3] * vel], axis=-1)
@@ -878,3 +939,139 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 8,
     zn = zn.reshape(batch + (4,))
     out = ImpactInfo(*(x.reshape(batch) for x in out))
     return zn, out
+
+
+class _Record(NamedTuple):
+    """What the replay needs from the root finder: the step's discrete history (per lane)."""
+
+    valid: jax.Array  #: the input satisfied the contact conditions
+    carry: jax.Array  #: the step started with a carry leg
+    squeeze: jax.Array  #: the step started as a pinch
+    kind0: jax.Array  #: the `Leg` the step started with
+    outcome: jax.Array  #: how the search ended (`LegEnd`)
+    hits: jax.Array  #: deflector impacts resolved explicitly
+    s: jax.Array  #: the time at which the search ended (the root, dimensionless)
+    done: jax.Array  #: the step finished (else BUDGET/INVALID: input returned)
+
+
+def _search(model: FreeMassDrill, z, budget: int, retry: tuple):
+    """The certified root finder: (z_next, info, record)."""
+    zf, zd, k, batch = _flatten_input(model, z)
+    c, valid, carry, squeeze, p0, zd = start_legs(k, zd)
+    kind0 = c.kind
+    c = run_legs(k, c, budget)
+    for extra, frac in retry:
+        c = _retry(k, c, extra, max(1, math.ceil(frac * zf.shape[0])))
+    m = _squeeze_buffer(retry, zf.shape[0])
+    pinch, ok = _pinches(k, c, squeeze, zd[:, 3], p0, m, model.pinch_rule)
+    c = c._replace(done=c.done & ok)
+    zn, info = _output(model, k, zf, zd, c, valid, carry, pinch, batch)
+    return zn, info, _Record(valid, carry, squeeze, kind0, c.outcome, c.hits, c.s, c.done)
+
+
+def _geometric(a2, n):
+    """(α2ⁿ, Σ_{j<n} α2ʲ) for integer n ≥ 0, with finite derivatives in α2 (also at α2 = 0
+    and α2 = 1, where the sum is n)."""
+    nf = n.astype(a2.dtype)
+    pos = n > 0
+    power = jnp.where(pos, jnp.where(pos, a2, 1.0) ** nf, 1.0)
+    below = a2 < 1.0
+    return power, jnp.where(below, (1.0 - power) / jnp.where(below, 1.0 - a2, 1.0), nf)
+
+
+def _replayed_legs(k: _Consts, st: _Start, rec: _Record) -> _Carry:
+    """The root finder's final state rebuilt in closed form from the record: differentiable
+    in the start state and the model (docs/contact_rules.md, leg by leg).
+
+    Flight with n explicit deflector bounces (Eq. 28): first impact at t₁ = sw with speed
+    D, the j-th outgoing speed α2ʲD, so t_n = t₁ + (2D/ε)Σ_{1≤j<n} α2ʲ, impulse
+    (1+α2)DΣ_{j<n}α2ʲ, energy ½D²(1 − α2²ⁿ). A Zeno rest (then the tip lands on the
+    ball: PINCH) takes all of the ball's momentum and energy: impulse εs − Vy (momentum
+    balance of the ball up to the pinch at s), energy ½D², rest at t₁ + 2α2D/(ε(1−α2)).
+    A carried pair moves as c0 + c1σ + c2σ² − amp cos(φ + σ) with the CARRY leg's
+    coefficients until the release (closed-form phase) or the deflector (a root).
+    Each root (plunger impact, tip landing, carried pair landing) is `implicit_root` of
+    its gap function at the time the root finder found.
+    """
+    out, eg, D = rec.outcome, k.eps_g, st.D
+    n = jnp.where(out == LegEnd.PLUNGER, rec.hits, 0)
+    power, geo = _geometric(k.a2, n)
+    bounced = n > 0
+    t_n = st.sw + 2.0 * D / eg * (geo - 1.0)  # the n-th bounce (n ≥ 1)
+    w_n = power * D  # the ball's speed after it
+    # ball: y(s) = b0 + b1 s − ½ε s² (before the first bounce: the start state)
+    b0 = jnp.where(bounced, -w_n * t_n - 0.5 * eg * t_n * t_n, st.U)
+    b1 = jnp.where(bounced, w_n + eg * t_n, st.Vy)
+    ampc, c2c = k.amp[Leg.CARRY], k.c2[Leg.CARRY]
+    pair = (st.U + ampc * st.cph, st.pc - ampc * st.sph, c2c, ampc)
+    flight = (st.X - b0, st.Vx - b1, k.c2[Leg.FLIGHT], k.A)
+    tip = (st.X, st.Vx, k.c2[Leg.REST], k.A)
+    is_p, is_k = out == LegEnd.PLUNGER, out == LegEnd.PINCH
+    is_c, is_r = out == LegEnd.CARRY_PINCH, out == LegEnd.RELEASE
+    benign = (0.0, -1.0, 0.0, 0.0)
+    coef = [jnp.where(is_p, f, jnp.where(is_k, t, jnp.where(is_c | is_r, q, b)))
+            for f, t, q, b in zip(flight, tip, pair, benign)]
+    # (a landing at s = 0, the stack holding from the start, is no root: s stays 0)
+    rooted = (is_p | is_k | is_c) & (rec.s > 0)
+    phi0 = st.ph
+    s_root = implicit_root(jnp.where(rooted, lax.stop_gradient(rec.s), 0.0), *coef, phi0)
+    s = jnp.where(rooted, s_root, jnp.where(is_r, st.t_rel, 0.0))
+    s = jnp.where(is_r & ~jnp.isfinite(st.t_rel), 0.0, s)
+    g0 = parabola_cosine(s, *coef, phi0)
+    g1 = coef[1] + 2.0 * coef[2] * s + coef[3] * jnp.sin(phi0 + s)
+    ph = jnp.mod(st.ph + s, TWO_PI)
+    from_flight = rec.kind0 == Leg.FLIGHT
+    imp = jnp.where(is_p, (1.0 + k.a2) * D * geo,
+                    jnp.where(is_k, eg * s - jnp.where(from_flight, st.Vy, 0.0), 0.0))
+    eng = jnp.where(is_p, 0.5 * D * D * (1.0 - power * power),
+                    jnp.where(is_k & from_flight, 0.5 * D * D, 0.0))
+    below = k.a2 < 1.0
+    t_zeno = 2.0 * k.a2 * D / (eg * jnp.where(below, 1.0 - k.a2, 1.0))
+    rest_at = jnp.where(is_k, jnp.where(from_flight, st.sw + t_zeno, 0.0), jnp.inf)
+    zero = jnp.zeros_like(s)
+    return _Carry(
+        kind=rec.kind0, g0=g0, g1=g1, cph=jnp.cos(st.ph + s), sph=jnp.sin(st.ph + s), ph=ph,
+        s=s, rem=jnp.where(bounced, t_n + 2.0 * w_n / eg, st.sw) - s,
+        vin=jnp.where(bounced, w_n, D), zeno=zero, rest_at=rest_at, hits=rec.hits, imp=imp,
+        eng=eng, done=rec.done, outcome=out, iters=jnp.zeros_like(rec.hits))
+
+
+def _replay(model: FreeMassDrill, z, rec: _Record, retry: tuple):
+    """The step as a differentiable function of (model, z), given its discrete history."""
+    zf, zd, k, batch = _flatten_input(model, z)
+    st = _start_state(k, zd, jnp.cos(jnp.mod(zd[:, 0], TWO_PI)), jnp.sin(jnp.mod(zd[:, 0], TWO_PI)))
+    zd = jnp.stack([zd[:, 0], st.X, st.Vx, st.Vy], axis=-1)
+    c = _replayed_legs(k, st, rec)
+    m = _squeeze_buffer(retry, zf.shape[0])
+    pinch, _ = _pinches(k, c, rec.squeeze, st.Vy, st.p, m, model.pinch_rule)
+    return _output(model, k, zf, zd, c, rec.valid, rec.carry, pinch, batch)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
+def _impact_map(model: FreeMassDrill, z, budget: int, retry: tuple):
+    return _search(model, z, budget, retry)[:2]
+
+
+@_impact_map.defjvp
+def _impact_map_jvp(budget, retry, primals, tangents):
+    model, z = primals
+    dmodel, dz = tangents
+    zn, info, rec = _search(model, z, budget, retry)
+    rec = jax.tree_util.tree_map(lax.stop_gradient, rec)
+
+    def real(t, p):  # integer leaves get float0 tangents: zeros of the float dtype
+        if t.dtype == jax.dtypes.float0:
+            return jnp.zeros(jnp.shape(p), jnp.result_type(p, float))
+        return t
+
+    as_float = lambda x: jnp.asarray(x, jnp.result_type(x, float))
+    model_f = jax.tree_util.tree_map(as_float, model)
+    dmodel = jax.tree_util.tree_map(real, dmodel, model_f)
+    z_f = as_float(z)
+    dz = real(dz, z_f)
+    _, (dzn, dinfo) = jax.jvp(lambda m, x: _replay(m, x, rec, retry), (model_f, z_f),
+                              (dmodel, dz.astype(z_f.dtype)))
+    dinfo = ImpactInfo(*(
+        d if jnp.issubdtype(p.dtype, jnp.floating) else np.zeros(p.shape, jax.dtypes.float0)
+        for d, p in zip(dinfo, info)))
+    return (zn, info), (dzn.astype(zn.dtype), dinfo)

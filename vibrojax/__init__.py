@@ -5,7 +5,19 @@ transfer operator or box graph -> attractors, Morse graph, basins, drilling meas
 See README.md and docs/contact_rules.md.
 """
 
-from . import classify, distributed, interval, io, maps, measures, morse, sweep, transient
+from . import (
+    classify,
+    distributed,
+    interval,
+    io,
+    maps,
+    measures,
+    models,
+    morse,
+    response,
+    sweep,
+    transient,
+)
 from .boxes import (
     Adaptive,
     BoxFaces,
@@ -27,14 +39,18 @@ from .classify import (
 from .measures import RemovalModel, TimeAverages, time_averages
 from .models import (
     PINCH_RULES,
+    FixedOscillator,
     FreeMassDrill,
     ImpactInfo,
+    RodDrill,
     Status,
     impact_map,
     pinch_outcome,
+    rod,
     simultaneous_pinch,
 )
 from .morse import MorseGraph, morse_graph
+from .response import LinearResponse, linear_response, smoothed_transition, stationary
 from .setoriented import Map, box_map, relative_attractor, unstable_set
 from .simulate import Orbit, phase_of_time, reconstruct, simulate
 from .transfer import (
@@ -58,8 +74,10 @@ __all__ = [
     "BoxFaces",
     "BoxGrid",
     "BoxSet",
+    "FixedOscillator",
     "FreeMassDrill",
     "ImpactInfo",
+    "LinearResponse",
     "Map",
     "MonteCarlo",
     "MorseGraph",
@@ -67,6 +85,7 @@ __all__ = [
     "Outer",
     "QuasiMonteCarlo",
     "RemovalModel",
+    "RodDrill",
     "Status",
     "TimeAverages",
     "TransferOperator",
@@ -89,12 +108,14 @@ __all__ = [
     "invariant_measure",
     "io",
     "lifetime_statistics",
+    "linear_response",
     "lyapunov_exponent",
     "lyapunov_spectrum",
     "maps",
     "mean_lifetime",
     "measures",
     "merge_touching",
+    "models",
     "morse",
     "morse_graph",
     "periodic_orbit",
@@ -102,8 +123,12 @@ __all__ = [
     "pinch_outcome",
     "reconstruct",
     "relative_attractor",
+    "response",
+    "rod",
     "simulate",
     "simultaneous_pinch",
+    "smoothed_transition",
+    "stationary",
     "sweep",
     "time_averages",
     "transient",

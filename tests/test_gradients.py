@@ -53,9 +53,21 @@ def _scenario(name):
     elif name == "carry":  # chatter closed as sticking, carry and release
         m = vj.FreeMassDrill(alpha1=0.5)
         z, st = _orbit(m, 300)
-    elif name == "rest":  # Zeno rest on the deflector, the tip landing, stack contact
+    elif name == "rest":  # Zeno rest from a flight, the tip landing, stack contact
         m = vj.FreeMassDrill(preload=0.0, alpha2=0.5)
-        z, st = _orbit(m, 80)
+        # an ensemble: of each orbit, the state whose step ends the flight in a Zeno rest
+        z = np.tile(np.asarray(SEED_Z0), (LANES, 1))
+        z[:, 0] = np.linspace(0.0, 2 * np.pi, LANES, endpoint=False)
+        z[:, 1] *= np.linspace(0.5, 1.5, LANES)
+        found = np.zeros(LANES, bool)
+        pick = z.copy()
+        for _ in range(200):
+            zn, info = vj.impact_map(m, jnp.asarray(z))
+            hit = ~found & (np.asarray(info.rest_time) > 0) & np.isfinite(np.asarray(info.rest_time))
+            pick[hit], found = z[hit], found | hit
+            z = np.asarray(zn)
+        assert found.sum() >= 4, found.sum()  # (rare: 7 of 96 orbits within 200 steps)
+        z, st = pick[found], np.ones(int(found.sum()), int)
     elif name == "pinch":  # μ = 1: the tip lands on the resting ball and the pinch separates
         m = vj.FreeMassDrill(mass_ratio=1.0)
         z, st = _orbit(m, 120)
@@ -187,24 +199,31 @@ def test_derivative_of_the_momentum_identity():
         model, z = _scenario(name)
         dz, dm = _direction(model, z, 1)
 
-        def residual(m, x):
+        def pieces(m, x):
             zn, info = vj.impact_map(m, x)
             ok = (info.status != Status.BUDGET) & (info.status != Status.INVALID)
             rate = (1 + m.mass_ratio) * m.gravity + m.mass_ratio * m.preload
             mom = lambda q: q[..., 3] + m.mass_ratio * q[..., 2]  # noqa: E731
-            r = info.deflector_impulse - rate * info.flight_time - (mom(zn) - mom(x))
-            return jnp.where(ok, r, 0.0), info.deflector_impulse
+            parts = jnp.stack([info.deflector_impulse, -rate * info.flight_time, -mom(zn),
+                               mom(x)], -1)
+            return jnp.where(ok[:, None], parts, 0.0)
 
-        (r, imp), (dr, dimp) = jax.jvp(residual, (model, z), (dm, dz))
-        dr, dimp = np.asarray(dr), np.asarray(dimp)
+        _, dparts = jax.jvp(pieces, (model, z), (dm, dz))
+        dparts = np.asarray(dparts)
+        dr = dparts.sum(-1)
         # a tangent is ±inf/NaN only at an (almost) exact tangency: arrivals at rounding speed
         _, info = vj.impact_map(model, z)
         speed = np.asarray(info.impact_speed) / float(model.scales()[2])
-        finite = np.isfinite(dr) & np.isfinite(dimp)
+        finite = np.all(np.isfinite(dparts), -1)
         assert np.all(finite | (speed < 1e-6)), (name, speed[~finite])
         assert finite.mean() > 0.8, (name, finite.mean())
-        scale = np.max(np.abs(dimp[finite])) + np.max(np.abs(np.asarray(imp)))
-        assert np.max(np.abs(dr[finite])) < 1e-8 * scale, (name, np.max(np.abs(dr)), scale)
+        # per lane, against the size of the terms that cancel; arrivals at near-grazing
+        # speed (0 < speed ≤ 1e-3 ℓΩ) have tangents ~1/speed whose rounding is checked loosely
+        scale = np.abs(dparts).sum(-1) + 1e-12 * np.max(np.abs(dparts[finite]))
+        rel = np.abs(dr[finite]) / scale[finite]
+        clear = ((speed > 1e-3) | (speed == 0.0))[finite]
+        assert clear.sum() >= 8 and np.all(rel[clear] < 1e-8), (name, np.max(rel[clear]))
+        assert np.all(rel < 1e-3), (name, np.max(rel))
 
 
 def test_reverse_mode_equals_forward_mode():

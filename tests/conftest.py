@@ -1,5 +1,7 @@
 """Shared pytest configuration: ``--runslow`` enables tests marked ``slow``."""
 
+import gc
+
 import jax
 import pytest
 
@@ -20,3 +22,16 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_code():
+    """Drop each test module's compiled kernels when the module is done.
+
+    Every XLA executable keeps a few memory mappings; one process compiling the whole
+    suite's kernels passes Linux's default vm.max_map_count (65 530) and LLVM then dies
+    in the middle of a compile (a segfault or abort, not a Python error). Clearing the
+    jit caches between modules keeps the count to what one module needs."""
+    yield
+    jax.clear_caches()
+    gc.collect()

@@ -203,7 +203,7 @@ def test_derivative_of_the_momentum_identity():
             zn, info = vj.impact_map(m, x)
             ok = (info.status != Status.BUDGET) & (info.status != Status.INVALID)
             rate = (1 + m.mass_ratio) * m.gravity + m.mass_ratio * m.preload
-            mom = lambda q: q[..., 3] + m.mass_ratio * q[..., 2]  # noqa: E731
+            mom = lambda q: q[..., 3] + m.mass_ratio * q[..., 2]
             parts = jnp.stack([info.deflector_impulse, -rate * info.flight_time, -mom(zn),
                                mom(x)], -1)
             return jnp.where(ok[:, None], parts, 0.0)
@@ -253,11 +253,11 @@ def test_returned_states_have_identity_derivative():
     model = vj.FreeMassDrill()
     z = jnp.asarray([[0.3, -1.0, 0.0, 0.0],  # the tip below the deflector: INVALID
                      [0.0, 1e-3, 0.0, -1e-3]])  # the seed's start: far more than 1 iteration
-    step = lambda m, x: vj.impact_map(m, x, budget=1, retry=())  # noqa: E731
+    step = lambda m, x: vj.impact_map(m, x, budget=1, retry=())
     _, info = step(model, z)
     assert list(np.asarray(info.status)) == [Status.INVALID, Status.BUDGET]
     dz, dm = _direction(model, z, 2)
-    (zn, _), (dzn, dinfo) = jax.jvp(step, (model, z), (dm, dz))
+    _, (dzn, dinfo) = jax.jvp(step, (model, z), (dm, dz))
     np.testing.assert_array_equal(np.asarray(dzn), np.asarray(dz))
     assert dinfo.status.dtype == jax.dtypes.float0
 

@@ -362,6 +362,69 @@ def two_traps(z, th):
     return c + th["k"] * (z - c)
 
 
+# --------------------------------------------------------------------------- maps that jump
+
+
+def jump(z, th):
+    """The doubling map with a jump that moves with c: T_c(x) = 2x + 1/4 [x >= c] mod 1."""
+    return 2.0 * z + 0.25 * (z[0] >= th["c"])
+
+
+def test_randomized_gradient_agrees_with_the_closed_form_on_a_smooth_map():
+    """The randomized-parameter gradient needs no derivative of f and is unbiased for the
+    chain with noisy parameters; on the circle map (smooth in theta, so the noise only adds
+    O(sigma^2)) it must reproduce -pi chi(sigma) of the closed form above within its own
+    standard errors, and those must be small enough to tell -pi from 0."""
+    boxes = CIRCLE.full(10)
+    r = linear_response(circle, THETA0, boxes, cos1, points=vj.UniformGrid(16), smoothing=2.0,
+                        parameter_smoothing={"a": 0.05, "b": 0.05})
+    exact = -math.pi * kick_cos(2.0 / 2**10)
+    assert r.grad_stderr["a"] < 0.1 * math.pi
+    assert abs(r.grad["a"] - exact) < 4.0 * r.grad_stderr["a"]
+    assert abs(r.grad["b"]) < 4.0 * r.grad_stderr["b"]
+    assert r.parameter_smoothing == {"a": 0.05, "b": 0.05}
+    # the mean is the noise-free chain's, as without the option
+    r0 = linear_response(circle, THETA0, boxes, cos1, points=vj.UniformGrid(16), smoothing=2.0,
+                         gradient=False)
+    assert r.mean == pytest.approx(r0.mean, abs=1e-12)
+    np.testing.assert_allclose(r.measure, r0.measure, rtol=1e-10)
+
+
+def test_randomized_gradient_sees_the_jump_the_pathwise_one_misses():
+    """T_c is flat in c except at the jump x = c, so the pathwise gradient is exactly 0 while
+    the stationary average moves: mass crosses the jump. Reference: central differences of
+    the whole smoothed pipeline with 4096 test points per box (a crossing every 4e-6 in c,
+    so a step of 1e-3 moves hundreds; converged: steps 3e-3, 1e-3, 3e-4 gave 1.818, 1.824,
+    1.819). The randomized gradient (2048 points per box, noise 2e-3) must agree within 4
+    standard errors, and those must be small enough that 0 is excluded."""
+    boxes = CIRCLE.full(6)
+    kw = {"smoothing": 1.0}
+
+    def mean(c):
+        return linear_response(jump, {"c": c}, boxes, cos1, points=vj.UniformGrid(4096),
+                               gradient=False, **kw).mean
+
+    h = 1e-3
+    ref = (mean(0.4 + h) - mean(0.4 - h)) / (2 * h)
+    assert abs(ref) > 1.0
+    path = linear_response(jump, {"c": 0.4}, boxes, cos1, points=vj.UniformGrid(64), **kw)
+    assert path.grad["c"] == 0.0 and path.grad_stderr is None
+    r = linear_response(jump, {"c": 0.4}, boxes, cos1, points=vj.UniformGrid(2048),
+                        parameter_smoothing={"c": 2e-3}, **kw)
+    assert r.grad_stderr["c"] < 0.2 * abs(ref)
+    assert abs(r.grad["c"] - ref) < 4.0 * r.grad_stderr["c"]
+
+
+def test_randomized_gradient_errors_and_zero_noise():
+    boxes = CIRCLE.full(6)
+    for bad in (0.0, -0.1, np.nan, {"a": 0.1}, {"a": -0.1, "b": 0.1}):
+        with pytest.raises(ValueError, match="parameter_smoothing"):
+            linear_response(circle, THETA0, boxes, cos1, parameter_smoothing=bad)
+    # relative noise on a zero parameter is zero noise: that entry is not estimated (NaN)
+    r = linear_response(circle, {"a": 0.1, "b": 0.0}, boxes, cos1, parameter_smoothing=0.05)
+    assert np.isnan(r.grad["b"]) and np.isfinite(r.grad["a"])
+
+
 def test_errors():
     boxes = CIRCLE.full(6)
     for bad in (0.0, -1.0, np.nan, [0.5, 0.5]):

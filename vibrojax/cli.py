@@ -314,6 +314,18 @@ def cmd_basins(args: argparse.Namespace) -> list[Path]:
     return written
 
 
+def cmd_scene(args: argparse.Namespace) -> list[Path]:
+    """Run a scene file (vibrojax.scene): the simplest model that holds it, one analysis."""
+    from vibrojax.scene import run_scene
+
+    out = args.out if args.out else str(Path("results") / "scenes" / Path(args.file).stem)
+    try:
+        res = run_scene(args.file, out, quick=args.quick)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    return [Path(f) for f in res["files"]]
+
+
 def _labels(n: int, atts: list[np.ndarray]) -> np.ndarray:
     lab = np.full(n, -1, dtype=np.int64)
     for i, a in enumerate(atts):
@@ -370,6 +382,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default=None, help="output folder [the transfer file's]")
     b.add_argument("--name", default="basins", help="file stem [basins]")
     b.set_defaults(run=cmd_basins)
+
+    s = sub.add_parser("scene", help="run a scene file (TOML): the simplest model that holds "
+                                     "it, one analysis (vibrojax.scene)")
+    s.add_argument("file", help="scene file (.toml), e.g. experiments/scenes/free_mass.toml")
+    s.add_argument("--out", default=None, help="output folder [results/scenes/<file stem>]")
+    s.add_argument("--quick", action="store_true", help="small sizes (vibrojax.scene.QUICK)")
+    s.set_defaults(run=cmd_scene)
     return p
 
 

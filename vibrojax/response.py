@@ -75,6 +75,31 @@ with ``m_ik = sum_{l in boxes} psi_l(f(x_ik))`` (the same weights as the rows of
 a per-unit-time average when ``b`` is the time a step takes (physics.md, "Under the
 invariant measure of the impact map, a per-time quantity is the ratio ...").
 
+Maps that jump
+--------------
+The pathwise gradient differentiates each test point's image. When the map jumps in the
+parameters (an impact map near grazing: a ball that just misses the plunger is caught a
+flight later), the derivative of a row of ``P`` also holds the mass that crosses the jump,
+which fixed test points never see, and next to the jump the pathwise derivative grows like
+``1/sqrt`` of the distance; the drill's pathwise gradients are then wrong by orders of
+magnitude (README, "Derivatives"). With ``parameter_smoothing`` the chain is the one whose
+every step draws its parameters from ``N(theta, diag sigma^2)``: row ``i`` of its matrix is
+``E_eps sum_k psi(f(x_ik, theta + sigma eps)) / ...``, smooth in ``theta`` whatever ``f``
+does. Its derivative is estimated without any derivative of ``f``: every test point gets
+its own direction ``eps_ik ~ N(0, I)`` and two extra images at ``theta +- sigma eps_ik``,
+entered into the chain with weight 0; the derivative ``wbar`` of the mean with respect to
+such a point's weight is the first-order effect of adding it (one adjoint solve for all
+points), and by Stein's identity ``E[(F(theta + sigma eps) - F(theta - sigma eps)) eps] / 2 =
+sigma grad E[F(theta + sigma eps)]``, so
+
+    grad = sum_ik (wbar_ik+ - wbar_ik-) eps_ik / (2 sigma)
+
+is unbiased for the randomized chain's gradient, linearised at the noise-free chain. Given
+the test points, the terms are independent, so ``grad_stderr = sqrt(sum terms^2)`` is a
+(slightly conservative) standard error; it falls like ``1/sqrt(N K)`` and grows like
+``1/sigma`` where the map jumps. Cost: three map passes (the parameters per lane make the
+two extra passes a ``vmap``) and a kernel three times as long, for every parameter at once.
+
 Cost
 ----
 The gradient with respect to every parameter comes from one reverse pass: the map's
@@ -136,6 +161,10 @@ class LinearResponse(NamedTuple):
     #                (e_i = 1 - kept mass of box i / K); the chain is conditioned on staying
     smoothing: np.ndarray  # (n,) kick standard deviation in box widths
     boxes: BoxSet  # the box collection the measure lives on
+    grad_stderr: Any = None  # with parameter_smoothing: standard error of each grad entry
+    #                          (a pytree like grad); None for the pathwise gradient
+    parameter_smoothing: Any = None  # the parameter noise's standard deviations (a pytree
+    #                                  like theta's float leaves), None for the pathwise one
 
 
 # --------------------------------------------------------------------------- the solve
@@ -366,6 +395,28 @@ def _map_forward(f, observable, per, io, X, dyn, static):
     return out, tang
 
 
+def _values_per_point(f, observable, per, io: _IO, X, TH, unravel, static):
+    """Like `_values` with a parameter vector per state: ``TH`` ``(B, p)``, the flat float
+    leaves (``unravel`` makes the pytree); a batched ``f`` is called on batches of one."""
+
+    def one(z, v):
+        theta = eqx.combine(unravel(v), static)
+        Z = z[None] if io.batched else z
+        out = f(Z, theta)
+        args = (Z, out, theta) if io.uses_image else (Z, theta)
+        a = observable(*args)
+        b = jnp.ones_like(a) if per is None else per(*args)
+        image = out[0] if io.has_aux else out
+        if io.batched:
+            return image[0], a[0], b[0]
+        return image, a, b
+
+    return jax.vmap(one)(X, TH)
+
+
+_map_per_point = eqx.filter_jit(_values_per_point)
+
+
 @eqx.filter_jit
 def _pull_reverse(vjp, ct):
     return vjp(ct)[0]
@@ -448,9 +499,13 @@ def _pattern(boxes: BoxSet, Y: np.ndarray, K: int, r: np.ndarray) -> _Pattern:
 
 
 @partial(jax.jit, static_argnames=("r", "K", "N", "truncate"))
-def _kernel(Y, a, b, base, finite, kept, seg, live, rows, width, s, *, r, K, N, truncate):
+def _kernel(Y, a, b, wt, base, finite, kept, seg, live, rows, width, s, *, r, K, N, truncate):
     """Row-normalised values of P at the pattern's pairs, box means of a and b, and each
-    box's kept mass (before normalisation, out of K)."""
+    box's kept mass (before normalisation, out of the weights' sum per box).
+
+    ``wt`` ``(M,)`` weighs each test point's row (1 for the chain's own points); a point of
+    weight 0 changes nothing, but the derivative with respect to its weight is the first-
+    order effect of adding it (the randomized-parameter gradient uses this)."""
     M, n = Y.shape
     y = jnp.where(finite[:, None], Y, base + 0.5 * width)
     t = (y - base) / width  # position in the box, in box widths
@@ -471,13 +526,14 @@ def _kernel(Y, a, b, base, finite, kept, seg, live, rows, width, s, *, r, K, N, 
         w = (w[:, :, None] * q[:, None, :]).reshape(M, -1)
     W = w.shape[1]
     wk = w.reshape(-1)[kept] * live
-    m_pt = jax.ops.segment_sum(wk, kept // W, M)  # kept mass of each test point
-    S = jax.ops.segment_sum(wk, seg, rows.shape[0])
+    m_raw = jax.ops.segment_sum(wk, kept // W, M)  # kept mass of each test point
+    m_pt = m_raw * wt
+    S = jax.ops.segment_sum(wk * wt[kept // W], seg, rows.shape[0])
     m_box = m_pt.reshape(N, K).sum(axis=1)
     safe = jnp.where(m_box > 0, m_box, 1.0)
     vals = S / safe[rows]
-    a = jnp.where(m_pt > 0, a, 0.0)
-    b = jnp.where(m_pt > 0, b, 0.0)
+    a = jnp.where(m_raw > 0, a, 0.0)
+    b = jnp.where(m_raw > 0, b, 0.0)
     abox = (m_pt * a).reshape(N, K).sum(axis=1) / safe
     bbox = (m_pt * b).reshape(N, K).sum(axis=1) / safe
     return vals, abox, bbox, m_box
@@ -561,6 +617,90 @@ def _pull_back(pulls, Ybar, abar, bbar, mode, dyn):
     return total
 
 
+def _run_map_per_point(f, observable, per, io, X, TH, unravel, static, chunk):
+    """Images and observables of states ``X`` ``(M, n)`` at their own parameters ``TH``."""
+    M = X.shape[0]
+    size = min(chunk, M)
+    outs = []
+    for i, j in _chunks(M, chunk):
+        Xc, Tc = (jnp.asarray(_pad_rows(x[i:j], size)) for x in (X, TH))
+        out = _map_per_point(f, observable, per, io, Xc, Tc, unravel, static)
+        outs.append(tuple(np.asarray(o)[: j - i] for o in out))
+    return tuple(np.concatenate(z) for z in zip(*outs, strict=True))
+
+
+def _noise_scale(parameter_smoothing: Any, dyn) -> np.ndarray:
+    """The parameter noise's standard deviation per flat float parameter: a number is
+    relative (``s |theta|``, elementwise), a pytree like theta absolute."""
+    flat = np.asarray(ravel_pytree(dyn)[0], dtype=np.float64)
+    ps = parameter_smoothing
+    if isinstance(ps, (int, float, np.floating, np.integer)) and not isinstance(ps, bool):
+        if not (math.isfinite(ps) and ps > 0):
+            raise ValueError(f"parameter_smoothing must be a positive number (relative "
+                             f"standard deviation) or a pytree like theta, got {ps!r}")
+        return float(ps) * np.abs(flat)
+    try:
+        sig_dyn, _ = _split(ps)
+        sig = np.asarray(ravel_pytree(sig_dyn)[0], dtype=np.float64)
+    except Exception as e:
+        raise ValueError(f"parameter_smoothing must be a number or a pytree like theta: {e}"
+                         ) from e
+    if sig.shape != flat.shape:
+        raise ValueError(f"parameter_smoothing has {sig.size} float entries, theta has "
+                         f"{flat.size}: give one standard deviation per float parameter")
+    if not (np.all(np.isfinite(sig)) and np.all(sig >= 0)):
+        raise ValueError("parameter_smoothing: standard deviations must be finite and >= 0")
+    return sig
+
+
+def _randomized_response(f, observable, per, io, setup, boxes, dyn, static, sig, seed,
+                         chunk, truncate):
+    """The randomized-parameter gradient (``linear_response(parameter_smoothing=...)``):
+    returns ``(mean, pi, num, den, m_box, grad_flat, stderr_flat)``."""
+    N, K, n = setup.X.shape
+    flat, unravel = ravel_pytree(dyn)
+    th = np.asarray(flat, dtype=np.float64)
+    p = th.size
+    rng = np.random.default_rng([int(seed), 0x9A7A])
+    eps = rng.standard_normal((N, K, p)) * (sig > 0)
+    X = setup.X.reshape(N * K, n)
+    Y0, a0, b0, _ = _run_map(f, observable, per, io, X, dyn, static, chunk, None)
+    dt = np.asarray(flat).dtype
+    ghosts = []
+    for sign in (1.0, -1.0):
+        TH = (th + sign * sig * eps).reshape(N * K, p).astype(dt)
+        Yg, ag, bg = _run_map_per_point(f, observable, per, io, X, TH, unravel, static, chunk)
+        bad = ~(np.isfinite(ag) & np.isfinite(bg))
+        Yg = np.where(bad[:, None], np.nan, Yg)
+        ghosts.append((Yg, np.where(bad, 0.0, ag), np.where(bad, 1.0, bg)))
+    # box i's 3K points: its K own ones (weight 1), then the K at theta + sigma eps, then
+    # the K at theta - sigma eps (weight 0: they enter through the weight's derivative)
+    def stack(k):
+        parts = [(Y0, a0, b0)[k]] + [g[k] for g in ghosts]
+        return np.concatenate([q.reshape((N, K) + q.shape[1:]) for q in parts], axis=1
+                              ).reshape((3 * N * K,) + parts[0].shape[1:])
+
+    Y, a, b = stack(0), stack(1), stack(2)
+    wt = np.concatenate([np.ones((N, K)), np.zeros((N, 2 * K))], axis=1).ravel()
+    pat = _pattern(boxes, Y, 3 * K, setup.r)
+    arrays, kw = _kernel_args(boxes, pat, setup.s, truncate, setup.r, 3 * K)
+    Yj, aj, bj = jnp.asarray(Y), jnp.asarray(a), jnp.asarray(b)
+    (vals, abox, bbox, m_box), vjp = jax.vjp(lambda w: _kernel(Yj, aj, bj, w, *arrays, **kw),
+                                             jnp.asarray(wt, dtype=Yj.dtype))
+    m_np = np.asarray(m_box)
+    _check_chain(pat, np.asarray(vals), m_np, np.asarray(abox), np.asarray(bbox), N, K, per)
+    rows, cols = jnp.asarray(pat.rows), jnp.asarray(pat.cols)
+    (mean, (pi, num, den)), bars = _tail_grad(rows, cols, vals, abox, bbox, N)
+    (wbar,) = vjp((bars[0], bars[1], bars[2], jnp.zeros_like(m_box)))
+    wbar = np.asarray(wbar, dtype=np.float64).reshape(N, 3 * K)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = (wbar[:, K:2 * K] - wbar[:, 2 * K:])[..., None] * eps / (2.0 * sig)
+        grad = np.where(sig > 0, terms.sum(axis=(0, 1)), np.nan)
+        stderr = np.where(sig > 0, np.sqrt((terms ** 2).sum(axis=(0, 1))), np.nan)
+    return mean, pi, num, den, m_np, unravel(jnp.asarray(grad, dt)), unravel(
+        jnp.asarray(stderr, dt))
+
+
 def _pad_rows_zero(x: np.ndarray, size: int) -> np.ndarray:
     if x.shape[0] == size:
         return x
@@ -614,6 +754,7 @@ def linear_response(
     truncate: float = 3.0,
     gradient: bool = True,
     mode: str = "reverse",
+    parameter_smoothing: Any = None,
     chunk: int = DEFAULT_CHUNK,
 ) -> LinearResponse:
     """Stationary average of ``observable`` under the smoothed transfer operator of ``f`` on
@@ -642,6 +783,13 @@ def linear_response(
         gradient: compute ``grad`` (else it is None and the map runs once, without vjp).
         mode: ``"reverse"`` (one ``jax.vjp`` of the map, residuals held) or ``"forward"``
             (one ``jax.jvp`` per float parameter, for maps without reverse mode).
+        parameter_smoothing: None (default: the pathwise gradient, through the map's
+            derivative at each test point), or the standard deviation of a Gaussian noise
+            on the parameters, relative (a number: ``s |theta|`` per entry) or absolute (a
+            pytree like ``theta``, e.g. ``jax.tree.map(lambda x: 0.05 * x, model)``): the
+            *randomized-parameter* gradient, for maps that jump in the parameters (module
+            docstring, "Maps that jump"). It needs no derivative of ``f``; ``grad_stderr``
+            holds its standard errors, and entries with zero noise are NaN.
         chunk: test points per device call.
 
     Returns:
@@ -665,12 +813,25 @@ def linear_response(
     dyn, static = _split(theta)
     io = _IO(bool(batched), bool(uses_image), bool(has_aux))
     _check_functions(f, observable, per, n, io, dyn, static)
+    if parameter_smoothing is not None and gradient:
+        sig = _noise_scale(parameter_smoothing, dyn)
+        mean, pi, num, den, m_np, grad, stderr = _randomized_response(
+            f, observable, per, io, setup, boxes, dyn, static, sig, seed, int(chunk), truncate)
+        pi = np.asarray(pi)
+        if not np.all(np.isfinite(pi)):
+            raise ValueError("the stationary solve failed (singular or ill-conditioned chain)")
+        return LinearResponse(
+            mean=float(mean), grad=jax.tree.map(np.asarray, grad), measure=pi,
+            numerator=float(num), denominator=float(den),
+            escape=float(max(0.0, pi @ (1.0 - m_np / K))), smoothing=setup.s, boxes=boxes,
+            grad_stderr=jax.tree.map(np.asarray, stderr), parameter_smoothing=jax.tree.map(
+                np.asarray, ravel_pytree(dyn)[1](jnp.asarray(sig))))
     run_mode = mode if gradient else None
     X = setup.X.reshape(N * K, n)
     Y, a, b, pulls = _run_map(f, observable, per, io, X, dyn, static, int(chunk), run_mode)
     pat = _pattern(boxes, Y, K, setup.r)
     arrays, kw = _kernel_args(boxes, pat, setup.s, truncate, setup.r, K)
-    ins = (jnp.asarray(Y), jnp.asarray(a), jnp.asarray(b))
+    ins = (jnp.asarray(Y), jnp.asarray(a), jnp.asarray(b), jnp.ones(N * K))
     if gradient:
         (vals, abox, bbox, m_box), kernel_vjp = jax.vjp(lambda *z: _kernel(*z, *arrays, **kw), *ins)
     else:
@@ -681,7 +842,7 @@ def linear_response(
     grad = None
     if gradient:
         (mean, (pi, num, den)), bars = _tail_grad(rows, cols, vals, abox, bbox, N)
-        Ybar, abar, bbar = kernel_vjp((bars[0], bars[1], bars[2], jnp.zeros_like(m_box)))
+        Ybar, abar, bbar, _ = kernel_vjp((bars[0], bars[1], bars[2], jnp.zeros_like(m_box)))
         g = _pull_back(pulls, np.asarray(Ybar), np.asarray(abar), np.asarray(bbar), mode, dyn)
         grad = jax.tree.map(np.asarray, g)
     else:
@@ -732,7 +893,8 @@ def smoothed_transition(
     Y, a, b, _ = _run_map(f, _zero, None, io, X, dyn, static, int(chunk), None)
     pat = _pattern(boxes, Y, K, setup.r)
     arrays, kw = _kernel_args(boxes, pat, setup.s, truncate, setup.r, K)
-    vals, _, _, m_box = _kernel(jnp.asarray(Y), jnp.asarray(a), jnp.asarray(b), *arrays, **kw)
+    vals, _, _, m_box = _kernel(jnp.asarray(Y), jnp.asarray(a), jnp.asarray(b),
+                                jnp.ones(N * K), *arrays, **kw)
     k = pat.nnz
     P = sp.csr_matrix((np.asarray(vals)[:k], (pat.rows[:k], pat.cols[:k])), shape=(N, N))
     return P, 1.0 - np.asarray(m_box) / K

@@ -11,7 +11,11 @@ where the time goes (setup, certified iterations, retry tiers, finish).
 Prints a table and writes results/bench/impact_map.{md,json}; the parameter-sweep
 throughput (sweep.{md,json}); and, when cmgdb is installed (or with ``--engine`` alone),
 the set-oriented engine on the Hénon and Leslie maps in every box-map mode beside
-CMGDB's Morse graph at the same depths (engine.{md,json}). Tests never assert timings;
+CMGDB's Morse graph at the same depths (engine.{md,json}). ``--response`` alone: the
+gradient cost of ``vibrojax.response.linear_response`` on the drill (the power into the
+stem of the μ = 2 design, experiments/drill_response.py), forward only against forward
+plus the gradient by all seven model fields, pathwise and randomized, at depths 12 and 14
+(response.{md,json}). Tests never assert timings;
 numbers are for the machine the bench ran on (printed in the header).
 
 A program outside the package (as diffrax's and optimistix's ``benchmarks/``): it switches
@@ -194,6 +198,10 @@ def main(argv=None):
     ap.add_argument("--depths", default="14,20,24", help="depths of --engine [14,20,24]")
     ap.add_argument("--processes", action="store_true",
                     help="only the engine in 1 and 2 local processes (vibrojax.launch)")
+    ap.add_argument("--response", action="store_true",
+                    help="only the gradient cost of linear_response on the drill")
+    ap.add_argument("--response-depths", default="12,14",
+                    help="covering depths of --response [12,14]")
     ap.add_argument("--mp-worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.mp_worker:
@@ -207,6 +215,9 @@ def main(argv=None):
         return
     if args.processes:
         _processes(args, machine)
+        return
+    if args.response:
+        _response(args, machine)
         return
     if not args.skip_sweep:
         print(f"parameter sweep (mass ratio 5..1000), machine: {machine}")
@@ -244,6 +255,55 @@ def main(argv=None):
     print(f"\nwritten: {args.out}/impact_map.md, {args.out}/impact_map.json")
     if not args.skip_engine and importlib.util.find_spec("CMGDB") is not None:
         _engine(args, machine)
+
+
+RESPONSE_HEADER = ("| design | depth | smoothing | boxes | test points | forward, s | "
+                   "pathwise gradient, s (ratio) | randomized gradient, s (ratio) |\n"
+                   "|---|---|---|---|---|---|---|---|")
+
+
+def bench_response(depths=(12, 14), smoothing: float = 0.15, points: int = 8) -> list[dict]:
+    """Warm wall time (best of 3) of ``linear_response`` of the power into the stem on the
+    main attractor's covering of the μ = 2 design (experiments/drill_response.py:
+    ``covering``, ``trim``, ``cost``): forward only, and with the gradient by all seven
+    fields, pathwise and randomized."""
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..",
+                                    "experiments"))
+    import drill_response as dr
+
+    from vibrojax.drill_analysis import drill_grid
+
+    model = FreeMassDrill(mass_ratio=2.0)
+    grid = drill_grid(dr.BOUNCING_DOMAIN["lower"], dr.BOUNCING_DOMAIN["upper"])
+    rows = []
+    for d in depths:
+        boxes = dr.covering(model, grid, d)
+        rows.append(dr.cost(dr.Config("bouncing (mu = 2)", model, grid, d, smoothing, points),
+                            boxes))
+    return rows
+
+
+def _fmt_response(r: dict) -> str:
+    return (f"| {r['design']} | {r['depth']} | {r['smoothing']} | {r['boxes']} | "
+            f"{r['test_points']} | {r['forward_s']:.2f} | {r['pathwise_s']:.2f} "
+            f"({r['pathwise_ratio']:.2f}) | {r['randomized_s']:.2f} "
+            f"({r['randomized_ratio']:.2f}) |")
+
+
+def _response(args, machine: str) -> None:
+    print(f"gradient cost of linear_response on the drill, machine: {machine}")
+    print(RESPONSE_HEADER)
+    rows = bench_response(tuple(int(d) for d in args.response_depths.split(",")))
+    for r in rows:
+        print(_fmt_response(r), flush=True)
+    with open(f"{args.out}/response.json", "w") as fh:
+        json.dump({"machine": machine, "response": rows}, fh, indent=1)
+    with open(f"{args.out}/response.md", "w") as fh:
+        fh.write(f"machine: {machine}\n\n{RESPONSE_HEADER}\n"
+                 + "\n".join(_fmt_response(r) for r in rows) + "\n")
+    print(f"written: {args.out}/response.md, {args.out}/response.json")
 
 
 MP_HEADER = ("| processes | drill covering depth 14 (16 points), s | its transition matrix "

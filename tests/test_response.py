@@ -415,6 +415,33 @@ def test_randomized_gradient_sees_the_jump_the_pathwise_one_misses():
     assert abs(r.grad["c"] - ref) < 4.0 * r.grad_stderr["c"]
 
 
+def circle_rows(Z, th):
+    """The circle map on a batch; th's leaves may be scalars or one value per row."""
+    a, b = th["a"], th["b"]
+    return 2.0 * Z + (a * jnp.sin(4.0 * jnp.pi * Z[:, 0]) + b)[:, None]
+
+
+def cos_rows(Z, th):
+    return jnp.cos(2.0 * jnp.pi * Z[:, 0])
+
+
+def test_lane_parameters_give_the_same_randomized_gradient():
+    """A batched f that takes one parameter set per row (lane_parameters) makes the two
+    extra passes batched calls instead of a vmap over single states: the same numbers."""
+    boxes = CIRCLE.full(8)
+    kw = {"points": vj.UniformGrid(8), "smoothing": 2.0,
+          "parameter_smoothing": {"a": 0.05, "b": 0.05}}
+    th = {"a": 0.02, "b": 0.0}
+    r1 = linear_response(circle, th, boxes, cos1, **kw)
+    r2 = linear_response(circle_rows, th, boxes, cos_rows, batched=True, lane_parameters=True,
+                         **kw)
+    for k in ("a", "b"):
+        assert r2.grad[k] == pytest.approx(r1.grad[k], rel=1e-9, abs=1e-12)
+        assert r2.grad_stderr[k] == pytest.approx(r1.grad_stderr[k], rel=1e-9)
+    with pytest.raises(ValueError, match="batched"):
+        linear_response(circle, th, boxes, cos1, lane_parameters=True, **kw)
+
+
 def test_randomized_gradient_errors_and_zero_noise():
     boxes = CIRCLE.full(6)
     for bad in (0.0, -0.1, np.nan, {"a": 0.1}, {"a": -0.1, "b": 0.1}):

@@ -97,8 +97,10 @@ sigma grad E[F(theta + sigma eps)]``, so
 is unbiased for the randomized chain's gradient, linearised at the noise-free chain. Given
 the test points, the terms are independent, so ``grad_stderr = sqrt(sum terms^2)`` is a
 (slightly conservative) standard error; it falls like ``1/sqrt(N K)`` and grows like
-``1/sigma`` where the map jumps. Cost: three map passes (the parameters per lane make the
-two extra passes a ``vmap``) and a kernel three times as long, for every parameter at once.
+``1/sigma`` where the map jumps. Cost: three map passes and a kernel three times as long,
+for every parameter at once; the two extra passes have a parameter set per state, so they
+are batched calls when ``f`` accepts that (``lane_parameters``: `vibrojax.impact_map` does)
+and a ``vmap`` over single states otherwise.
 
 Cost
 ----
@@ -324,6 +326,7 @@ class _IO(NamedTuple):
     batched: bool  # f takes (B, n) states, observables return (B,)
     uses_image: bool  # observables get f's output: observable(z, f(z, theta), theta)
     has_aux: bool  # f returns (image, aux)
+    lanes: bool = False  # batched f takes parameters per state (leaves with a batch axis)
 
 
 def _check_functions(f, observable, per, n, io: _IO, dyn, static) -> None:
@@ -395,12 +398,20 @@ def _map_forward(f, observable, per, io, X, dyn, static):
     return out, tang
 
 
-def _values_per_point(f, observable, per, io: _IO, X, TH, unravel, static):
-    """Like `_values` with a parameter vector per state: ``TH`` ``(B, p)``, the flat float
-    leaves (``unravel`` makes the pytree); a batched ``f`` is called on batches of one."""
+def _values_per_point(f, observable, per, io: _IO, X, TH, static):
+    """Like `_values` with parameters per state: ``TH`` the float leaves with a leading axis
+    ``(B,)``; a batched ``f`` is called on batches of one."""
+
+    if io.lanes:  # f takes the whole batch with its parameters
+        theta = eqx.combine(TH, static)
+        out = f(X, theta)
+        args = (X, out, theta) if io.uses_image else (X, theta)
+        a = observable(*args)
+        b = jnp.ones_like(a) if per is None else per(*args)
+        return (out[0] if io.has_aux else out), a, b
 
     def one(z, v):
-        theta = eqx.combine(unravel(v), static)
+        theta = eqx.combine(v, static)
         Z = z[None] if io.batched else z
         out = f(Z, theta)
         args = (Z, out, theta) if io.uses_image else (Z, theta)
@@ -618,13 +629,14 @@ def _pull_back(pulls, Ybar, abar, bbar, mode, dyn):
 
 
 def _run_map_per_point(f, observable, per, io, X, TH, unravel, static, chunk):
-    """Images and observables of states ``X`` ``(M, n)`` at their own parameters ``TH``."""
+    """Images and observables of states ``X`` ``(M, n)`` at their own parameters ``TH``
+    ``(M, p)`` (flat; ``unravel`` makes one pytree of them)."""
     M = X.shape[0]
     size = min(chunk, M)
     outs = []
     for i, j in _chunks(M, chunk):
         Xc, Tc = (jnp.asarray(_pad_rows(x[i:j], size)) for x in (X, TH))
-        out = _map_per_point(f, observable, per, io, Xc, Tc, unravel, static)
+        out = _map_per_point(f, observable, per, io, Xc, jax.vmap(unravel)(Tc), static)
         outs.append(tuple(np.asarray(o)[: j - i] for o in out))
     return tuple(np.concatenate(z) for z in zip(*outs, strict=True))
 
@@ -755,6 +767,7 @@ def linear_response(
     gradient: bool = True,
     mode: str = "reverse",
     parameter_smoothing: Any = None,
+    lane_parameters: bool = False,
     chunk: int = DEFAULT_CHUNK,
 ) -> LinearResponse:
     """Stationary average of ``observable`` under the smoothed transfer operator of ``f`` on
@@ -790,6 +803,12 @@ def linear_response(
             *randomized-parameter* gradient, for maps that jump in the parameters (module
             docstring, "Maps that jump"). It needs no derivative of ``f``; ``grad_stderr``
             holds its standard errors, and entries with zero noise are NaN.
+        lane_parameters: with ``batched`` and ``parameter_smoothing``: ``f`` (and the
+            observables) accept ``theta`` whose float leaves carry a leading axis of the
+            batch, one parameter set per state (`vibrojax.impact_map` does: a model whose
+            fields are arrays), so the two extra passes are batched calls; else each state
+            is mapped alone under ``jax.vmap`` (for the drill's map some twenty times
+            slower: every lane then pays the retry budgets).
         chunk: test points per device call.
 
     Returns:
@@ -811,7 +830,9 @@ def linear_response(
         raise ValueError(f"observable must be callable, got {observable!r}")
     n, N, K = boxes.grid.ndim, len(boxes), setup.K
     dyn, static = _split(theta)
-    io = _IO(bool(batched), bool(uses_image), bool(has_aux))
+    if lane_parameters and not batched:
+        raise ValueError("lane_parameters needs batched=True (f maps batches of states)")
+    io = _IO(bool(batched), bool(uses_image), bool(has_aux), bool(lane_parameters))
     _check_functions(f, observable, per, n, io, dyn, static)
     if parameter_smoothing is not None and gradient:
         sig = _noise_scale(parameter_smoothing, dyn)

@@ -1565,7 +1565,8 @@ def _sensitivity(built, s, png):
         boxes = boxes.select(lost < 1.0)
     t = time.perf_counter()
     try:
-        r = linear_response(f, theta, boxes, num, parameter_smoothing=noise, **kw)
+        r = linear_response(f, theta, boxes, num, parameter_smoothing=noise,
+                            lane_parameters=True, **kw)
     except ValueError as e:
         raise ValueError(f"sensitivity on attractor {idx} ({len(boxes)} boxes): {e}") from None
     seconds = time.perf_counter() - t

@@ -18,6 +18,7 @@ from __future__ import annotations
 import enum
 import functools
 import math
+from functools import partial
 from typing import NamedTuple
 
 import equinox as eqx
@@ -224,7 +225,8 @@ class _SubImpacts(NamedTuple):
     scale: jax.Array  #: a power of two keeping max(|v|, |q|) in [1/2, 1)
 
 
-def pinch_outcome(mu, alpha1, alpha2, v0, q0, iters: int = PINCH_ITERS) -> PinchOutcome:
+def pinch_outcome(mu, alpha1, alpha2, v0, q0, iters: int = PINCH_ITERS,
+                  early_exit: bool = False) -> PinchOutcome:
     """Resolve the pinch sequence from ball/plunger velocities (v0, q0) (dimensionless).
 
     While the plunger approaches the ball (q − v < 0) apply the plunger–ball law
@@ -240,6 +242,10 @@ def pinch_outcome(mu, alpha1, alpha2, v0, q0, iters: int = PINCH_ITERS) -> Pinch
     Returns a `PinchOutcome` (v_f, q_f, impulse, energy, n_deflector_subimpacts,
     separated, resolved); ``resolved`` is false when the sequence neither separated nor is geometric
     (complex eigenvalues: it would separate after more than ``iters`` sub-impacts).
+
+    ``early_exit`` (static) stops the loop once (all lanes of a batched call) separated:
+    the same result (a separated sequence's state is frozen), much faster under ``vmap``,
+    but a ``while_loop``, which reverse mode cannot differentiate.
     """
     dt = jnp.result_type(v0, float)
     mu = jnp.asarray(mu, dt)
@@ -277,7 +283,12 @@ def pinch_outcome(mu, alpha1, alpha2, v0, q0, iters: int = PINCH_ITERS) -> Pinch
     z = jnp.zeros((), dt)
     init = _SubImpacts(jnp.asarray(v0, dt), jnp.asarray(q0, dt), z, z, jnp.zeros((), jnp.int32),
                        jnp.zeros((), bool), jnp.zeros((), bool), jnp.ones((), dt))
-    v, q, imp, eng, n, done, last_pb, scale = lax.fori_loop(0, iters, body, init)
+    if early_exit:
+        _, out = lax.while_loop(lambda st: (st[0] < iters) & ~jnp.all(st[1].done),
+                                lambda st: (st[0] + 1, body(st[0], st[1])), (0, init))
+    else:
+        out = lax.fori_loop(0, iters, body, init)
+    v, q, imp, eng, n, done, last_pb, scale = out
     v, q = v * scale, q * scale  # the velocities themselves (they may underflow now)
 
     # Closed-form tail (only used when not separated): bring the state to "before PB".
@@ -792,6 +803,29 @@ class _LanePinch(NamedTuple):
     speed: jax.Array  #: the arrival speed |q0| of a tip or carried ball (0 for a squeeze)
 
 
+def _lane_sequences(k: _Consts, need, from_carry, m: int) -> PinchOutcome:
+    """Per-lane models: each lane in ``need``'s unit pinch sequence (from (0, −1) or, where
+    ``from_carry``, (−1, −1)), gathered ``m`` lanes at a time; the other lanes get a
+    separated, resolved placeholder (their pinch columns are not used)."""
+    n = need.shape[0]
+    dt = k.mu.dtype
+    zero = jnp.zeros(n, dt)
+    yes = jnp.ones(n, bool)
+    init = PinchOutcome(zero, zero, zero, zero, jnp.zeros(n, jnp.int32), yes, yes)
+
+    def body(state):
+        out, todo = state
+        idx = jnp.nonzero(todo, size=m, fill_value=0)[0]
+        dest = jnp.where(todo[idx], idx, n)  # padding slots write nowhere
+        v0 = jnp.where(from_carry[idx], -1.0, 0.0).astype(dt)
+        seq = jax.vmap(partial(pinch_outcome, early_exit=True))(
+            k.mu[idx], k.a1[idx], k.a2[idx], v0, -jnp.ones(m, dt))
+        out = PinchOutcome(*(full.at[dest].set(part, mode="drop") for full, part in zip(out, seq)))
+        return out, todo.at[dest].set(False, mode="drop")
+
+    return lax.while_loop(lambda st: jnp.any(st[1]), body, (init, need))[0]
+
+
 def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "sequential"):
     """Per-lane pinch outcomes (a `_LanePinch`) and whether each was resolved.
 
@@ -812,9 +846,13 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "seque
     from_carry = c.outcome == LegEnd.CARRY_PINCH
     lam = -jnp.minimum(c.g1, 0.0)
     if rule == "sequential":
-        rest = pinch_outcome(k.mu, k.a1, k.a2, 0.0 * one, -one)
-        carr = pinch_outcome(k.mu, k.a1, k.a2, -one, -one)
-        unit = PinchOutcome(*(jnp.where(from_carry, b, a) for a, b in zip(rest, carr)))
+        if jnp.ndim(k.mu):  # a model per lane: the sequences of the lanes that pinch
+            need = (c.outcome == LegEnd.PINCH) | (c.outcome == LegEnd.CARRY_PINCH)
+            unit = _lane_sequences(k, need, from_carry, max(1, -(-need.shape[0] // 8)))
+        else:
+            rest = pinch_outcome(k.mu, k.a1, k.a2, 0.0 * one, -one)
+            carr = pinch_outcome(k.mu, k.a1, k.a2, -one, -one)
+            unit = PinchOutcome(*(jnp.where(from_carry, b, a) for a, b in zip(rest, carr)))
         # homogeneity: velocities and impulse scale with the arrival speed, energy with its square
         cols = unit._replace(v=unit.v * lam, q=unit.q * lam, impulse=unit.impulse * lam,
                              energy=unit.energy * lam * lam)
@@ -824,8 +862,10 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "seque
     def gather(cols: PinchOutcome) -> PinchOutcome:
         idx = jnp.nonzero(squeeze, size=m, fill_value=0)[0]
         real = squeeze[idx]
-        sq = jax.vmap(lambda v, q: pinch_outcome(k.mu, k.a1, k.a2, v, q, SQUEEZE_ITERS))(
-            vy0[idx], p0[idx])
+        ks = _take(k, idx)
+        sq = jax.vmap(lambda mu, a1, a2, v, q: pinch_outcome(mu, a1, a2, v, q, SQUEEZE_ITERS),
+                      in_axes=tuple(0 if jnp.ndim(x) else None for x in (ks.mu, ks.a1, ks.a2))
+                      + (0, 0))(ks.mu, ks.a1, ks.a2, vy0[idx], p0[idx])
         got = jnp.zeros_like(squeeze).at[idx].set(real)
         out = [full.at[idx].set(jnp.where(real, part, full[idx])) for full, part in zip(cols, sq)]
         out[-1] = out[-1] & (~squeeze | got)
@@ -860,7 +900,7 @@ def _retry(k: _Consts, c: _Carry, extra: int, m: int) -> _Carry:
         pending = ~c.done & ~tried
         idx = jnp.nonzero(pending, size=m, fill_value=0)[0]
         real = pending[idx]  # fill_value repeats lane 0: write back only real entries
-        sub = run_legs(k, jax.tree_util.tree_map(lambda x: x[idx], c), extra)
+        sub = run_legs(_take(k, idx), jax.tree_util.tree_map(lambda x: x[idx], c), extra)
         c = jax.tree_util.tree_map(
             lambda full, part: full.at[idx].set(jnp.where(real, part, full[idx])), c, sub)
         return r + 1, c, tried.at[idx].set(tried[idx] | real)
@@ -917,6 +957,25 @@ def _flatten_input(model: FreeMassDrill, z):
     return zf, zd, map_constants(model, dt), z.shape[:-1]
 
 
+_FLOAT_FIELDS = ("u0", "frequency", "mass_ratio", "alpha1", "alpha2", "preload", "gravity")
+
+
+def _lane_model(model: FreeMassDrill, z) -> FreeMassDrill:
+    """The model with one parameter set per lane, shape (N,) (N states in ``z``), when any
+    float field is an array (broadcast to ``z.shape[:-1]``); else the model unchanged."""
+    vals = [getattr(model, f) for f in _FLOAT_FIELDS]
+    if all(jnp.ndim(v) == 0 for v in vals):
+        return model
+    batch = jnp.shape(z)[:-1]
+    flat = [jnp.broadcast_to(jnp.asarray(v), batch).reshape(-1) for v in vals]
+    return eqx.tree_at(lambda m: [getattr(m, f) for f in _FLOAT_FIELDS], model, flat)
+
+
+def _take(k: _Consts, idx) -> _Consts:
+    """The constants of lanes ``idx`` (per-lane models; scalars are shared)."""
+    return jax.tree_util.tree_map(lambda a: a[idx] if jnp.ndim(a) else a, k)
+
+
 def _squeeze_buffer(retry: tuple, n: int) -> int:
     return max(1, math.ceil(retry[0][1] * n)) if retry else 1
 
@@ -956,6 +1015,7 @@ class _Record(NamedTuple):
 
 def _search(model: FreeMassDrill, z, budget: int, retry: tuple):
     """The certified root finder: (z_next, info, record)."""
+    model = _lane_model(model, z)
     zf, zd, k, batch = _flatten_input(model, z)
     c, valid, carry, squeeze, p0, zd = start_legs(k, zd)
     kind0 = c.kind
@@ -1038,6 +1098,7 @@ def _replayed_legs(k: _Consts, st: _Start, rec: _Record) -> _Carry:
 
 def _replay(model: FreeMassDrill, z, rec: _Record, retry: tuple):
     """The step as a differentiable function of (model, z), given its discrete history."""
+    model = _lane_model(model, z)
     zf, zd, k, batch = _flatten_input(model, z)
     st = _start_state(k, zd, jnp.cos(jnp.mod(zd[:, 0], TWO_PI)), jnp.sin(jnp.mod(zd[:, 0], TWO_PI)))
     zd = jnp.stack([zd[:, 0], st.X, st.Vx, st.Vy], axis=-1)

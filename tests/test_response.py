@@ -452,6 +452,18 @@ def test_randomized_gradient_errors_and_zero_noise():
     assert np.isnan(r.grad["b"]) and np.isfinite(r.grad["a"])
 
 
+def test_unique_pairs_is_numpy_unique(monkeypatch):
+    rng = np.random.default_rng(3)
+    n = 300
+    pair = rng.integers(0, n * n, 50_000) // 7 * 7  # duplicates and gaps
+    ref_u, ref_i = np.unique(pair, return_inverse=True)
+    for limit in (response.BITMAP_PAIRS, 0):  # the bitmap, then the sort
+        monkeypatch.setattr(response, "BITMAP_PAIRS", limit)
+        u, i = response._unique_pairs(pair, n)
+        np.testing.assert_array_equal(u, ref_u)
+        np.testing.assert_array_equal(i, ref_i)
+
+
 def test_errors():
     boxes = CIRCLE.full(6)
     for bad in (0.0, -1.0, np.nan, [0.5, 0.5]):

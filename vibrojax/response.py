@@ -467,6 +467,22 @@ def _offsets(r: np.ndarray) -> np.ndarray:
                     dtype=np.int64).reshape(-1, r.size)
 
 
+#: Largest N * N for which `_unique_pairs` uses a bitmap (64 MiB) instead of a sort.
+BITMAP_PAIRS = 2**26
+
+
+def _unique_pairs(pair: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(pair, return_inverse=True)`` for keys ``row * n + col`` in ``[0, n^2)``:
+    through a bitmap of the key range and a binary search when that is small (no sort of
+    the ~1e7 window entries), else by sorting."""
+    if n * n > BITMAP_PAIRS:
+        return np.unique(pair, return_inverse=True)
+    present = np.zeros(n * n, dtype=bool)
+    present[pair] = True
+    uniq = np.flatnonzero(present)
+    return uniq, np.searchsorted(uniq, pair)
+
+
 def _pattern(boxes: BoxSet, Y: np.ndarray, K: int, r: np.ndarray) -> _Pattern:
     """Window boxes of every image that are in ``boxes``, and the unique (row, col) pairs."""
     grid, depth = boxes.grid, boxes.depth
@@ -493,7 +509,7 @@ def _pattern(boxes: BoxSet, Y: np.ndarray, K: int, r: np.ndarray) -> _Pattern:
     kept = np.flatnonzero(pos >= 0)
     N = len(boxes)
     pair = (kept // (K * W)) * N + pos.ravel()[kept]
-    uniq, seg = np.unique(pair, return_inverse=True)
+    uniq, seg = _unique_pairs(pair, N)
     L, nnz = kept.size, uniq.size
     Lp, nnzp = _bucket(L), _bucket(nnz + 1)  # one spare segment takes the padding
     pad = Lp - L

@@ -1565,8 +1565,10 @@ def _sensitivity(built, s, png):
         boxes = boxes.select(lost < 1.0)
     t = time.perf_counter()
     try:
+        # the drill's impact_map takes a model per lane (the fixed oscillator's does not:
+        # its ghost passes run under vmap)
         r = linear_response(f, theta, boxes, num, parameter_smoothing=noise,
-                            lane_parameters=True, **kw)
+                            lane_parameters=name == "FreeMassDrill", **kw)
     except ValueError as e:
         raise ValueError(f"sensitivity on attractor {idx} ({len(boxes)} boxes): {e}") from None
     seconds = time.perf_counter() - t

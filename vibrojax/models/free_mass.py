@@ -918,7 +918,9 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 8,
     """One step of the impact map (Eq. 27): the state after the next ball–plunger contact.
 
     Args:
-        model: the drill's parameters.
+        model: the drill's parameters. Its float fields may be arrays broadcastable to
+            ``z.shape[:-1]``: one parameter set per state, in the same batched call
+            (the randomized gradient of `vibrojax.linear_response` uses this).
         z: array (..., 4) of (φ [rad], x [m], ẋ⁺ [m/s], ẏ⁺ [m/s]) just after a
             ball–plunger contact. float32 or float64; the result has the same dtype.
         budget: certified root-finder iterations for every lane.

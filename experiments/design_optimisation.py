@@ -48,8 +48,8 @@ jumps (the ball just misses or hits the plunger) and its derivative has a 1/√ 
 (physics.md). The pathwise gradient is the exact derivative of the current smooth piece,
 but it sees neither the jumps nor the flux of mass across the moving grazing surface; in
 the preload and the frequency, which move the contact times, it is dominated by the few
-test points nearest grazing (on the μ = 2 design it gives 44 for an exact 2:
-experiments/drill_response.py). The randomized gradient sees the jumps. The run's
+test points nearest grazing (on the μ = 2 design, for an exact 2, it gives 128 at depth 12
+and −113 at depth 14: experiments/drill_response.py). The randomized gradient sees the jumps. The run's
 ``gradient_check`` compares the start's gradient with central differences of J over
 ±0.05 in u (the scale of an adam step).
 

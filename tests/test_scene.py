@@ -322,8 +322,8 @@ def test_free_mass_sensitivity_example(tmp_path):
     """The drill's impulse-rate gradient (randomized parameters) against the momentum
     identity of physics.md: d/d(preload, gravity, alpha2) = (mu, 1 + mu, 0) exactly. At the
     example's full size (depth 12, 8 points: about 40 s) each must lie within 4 of its
-    standard errors, which must be small enough to tell mu from 0 (the pathwise gradient
-    of the same chain is 44 by the preload: README, "Derivatives")."""
+    standard errors, which must be small enough to tell mu from 0 (pathwise gradients of
+    such chains are off by one to two orders of magnitude: README, "Derivatives")."""
     res = S.run_scene(SCENES / "free_mass_sensitivity.toml", tmp_path, verbose=False)
     assert (tmp_path / "results.json").is_file() and (tmp_path / "sensitivity.png").is_file()
     r = res["results"]

@@ -1,7 +1,9 @@
 """impact_map with one parameter set per lane (a model whose float fields are arrays).
 
-References: the same map called lane by lane with scalar models (``jax.vmap``), and the
-scalar-model call itself when every lane has the same parameters (bit for bit)."""
+References: the same map called lane by lane with scalar models (``lax.map``: a loop, one
+state and one scalar model at a time), and the scalar-model call itself when every lane has
+the same parameters (bit for bit). Also ``jax.vmap`` of the map, which is routed to these
+per-lane models (the custom_vmap rule of impact_map), against the batched call."""
 
 import functools
 
@@ -56,8 +58,10 @@ def test_lane_models_match_the_map_lane_by_lane(mu, rule):
         zn, info = vj.impact_map(m, z)
         return zn, info
 
-    # lane by lane: a scalar model per state, all in one vmap
-    zv, iv = jax.jit(jax.vmap(one))(_lanes(model, vals), jnp.asarray(Z))
+    # lane by lane: a scalar model per state, one state at a time (a loop; vmap would be
+    # folded into the per-lane batched call under test)
+    zv, iv = jax.jit(lambda m, z: jax.lax.map(lambda a: one(*a), (m, z)))(
+        _lanes(model, vals), jnp.asarray(Z))
     st_l, st_v = np.asarray(il.status), np.asarray(iv.status)
     assert np.mean(st_l == int(vj.Status.INVALID)) < 0.01
     if mu == 200.0:  # the hopping regime: pinches and landings in the batch
@@ -89,3 +93,50 @@ def test_equal_lanes_reproduce_the_scalar_model(mu):
     scale = np.array([1.0, 1e-3, 1.0, 1.0])
     np.testing.assert_allclose(np.asarray(za) / scale, np.asarray(zb) / scale, rtol=0,
                                atol=1e-9)
+
+
+def _assert_same(a, b):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        assert x.shape == y.shape and x.dtype == y.dtype
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_vmap_over_states_is_the_batched_call():
+    """A vmap over single states runs as one batched call (custom_vmap): bit for bit the
+    batched result, nested vmaps too, and its gradients are the batched Jacobian's
+    diagonal blocks."""
+    model = vj.FreeMassDrill(mass_ratio=2.0)
+    Z = jnp.asarray(_states(2.0)[:512])
+    one = lambda z: vj.impact_map(model, z, budget=4)  # small budget: retry tiers in use
+    batched = jax.jit(one)(Z)
+    assert np.mean(np.asarray(batched[1].iterations) > 4) > 0.05
+    _assert_same(jax.jit(jax.vmap(one))(Z), batched)
+    _assert_same(jax.jit(jax.vmap(jax.vmap(one)))(Z.reshape(16, 32, 4)),
+                 jax.tree_util.tree_map(lambda x: x.reshape((16, 32) + x.shape[1:]), batched))
+    # vmap over a batch axis of batches (the inner call already batched)
+    _assert_same(jax.jit(jax.vmap(one))(Z.reshape(8, 64, 4)),
+                 jax.tree_util.tree_map(lambda x: x.reshape((8, 64) + x.shape[1:]), batched))
+    # gradients through the vmapped map: the state Jacobian lane by lane
+    out = lambda z: one(z)[0][..., 2] + one(z)[1].deflector_impulse
+    g = jax.jit(jax.vmap(jax.grad(out)))(Z[:32])
+    J = jax.jit(jax.jacfwd(out))(Z[:32])
+    np.testing.assert_allclose(np.asarray(g), np.asarray(jnp.einsum("iij->ij", J)), rtol=1e-12,
+                               atol=0)
+
+
+def test_vmap_over_models_is_the_per_lane_call():
+    """vmap over designs (a model field mapped, states mapped or shared) is the per-lane
+    model's batched call, and the design gradient is the per-lane one."""
+    model = vj.FreeMassDrill()
+    Z = jnp.asarray(_states(200.0)[:256])
+    mus = jnp.linspace(100.0, 400.0, 8)
+    f = lambda mu, z: vj.impact_map(eqx.tree_at(lambda m: m.mass_ratio, model, mu), z)
+    per_lane = jax.jit(f)(mus[:, None], Z.reshape(8, 32, 4))
+    _assert_same(jax.jit(jax.vmap(f))(mus, Z.reshape(8, 32, 4)), per_lane)
+    shared = jax.jit(jax.vmap(f, in_axes=(0, None)))(mus, Z[:32])
+    _assert_same(shared, jax.jit(f)(mus[:, None], jnp.broadcast_to(Z[:32], (8, 32, 4))))
+    dmu = lambda mu, z: jnp.sum(f(mu, z)[0][..., 2])
+    g = jax.jit(jax.vmap(jax.grad(dmu)))(mus, Z.reshape(8, 32, 4))
+    ref = [jax.grad(dmu)(mus[i], Z.reshape(8, 32, 4)[i]) for i in range(3)]
+    np.testing.assert_allclose(np.asarray(g[:3]), np.asarray(ref), rtol=1e-9)
+    assert np.all(np.isfinite(np.asarray(g))) and np.any(np.asarray(g) != 0)

@@ -1110,16 +1110,58 @@ def _replay(model: FreeMassDrill, z, rec: _Record, retry: tuple):
     return _output(model, k, zf, zd, c, rec.valid, rec.carry, pinch, batch)
 
 
+@functools.cache
+def _batched_search(budget: int, retry: tuple):
+    """`_search` at this budget as a ``custom_vmap`` function of (model, z).
+
+    Under ``jax.vmap`` the step runs once on the whole batch instead of lane by lane:
+    the mapped axis is folded into the states (a model mapped along with them becomes a
+    model per lane, `_lane_model`), so a vmap over single states costs what one batched
+    call costs, and each lane's retries stay in the gathered tiers instead of every lane
+    paying the largest budget. Nested vmaps fold one axis at a time (the rule calls the
+    function again). Never differentiated itself: the custom JVP of `_impact_map` only
+    uses its primal outputs.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def search(model, z):
+        return _search(model, z, budget, retry)
+
+    @search.def_vmap
+    def _fold(axis_size, in_batched, model, z):
+        model_batched, z_batched = in_batched
+        if not z_batched:
+            z = jnp.broadcast_to(z, (axis_size,) + jnp.shape(z))
+        lead = jnp.ndim(z) - 1  # batch axes of the states, the mapped one first
+
+        def per_lane(leaf, batched):
+            # a mapped field (axis_size,) + s, s broadcastable to the states' batch axes
+            # after the first: right-aligned broadcasting needs ones after the mapped axis
+            if not batched:
+                return leaf
+            shape = jnp.shape(leaf)
+            return jnp.reshape(leaf, shape[:1] + (1,) * (lead - len(shape)) + shape[1:])
+
+        model = jax.tree_util.tree_map(per_lane, model, model_batched)
+        zn, info, rec = search(model, z)
+        # the record is per flattened lane: (axis_size · n,) -> (axis_size, n)
+        rec = jax.tree_util.tree_map(lambda x: x.reshape(axis_size, -1), rec)
+        out = (zn, info, rec)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return search
+
+
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
 def _impact_map(model: FreeMassDrill, z, budget: int, retry: tuple):
-    return _search(model, z, budget, retry)[:2]
+    return _batched_search(budget, retry)(model, z)[:2]
 
 
 @_impact_map.defjvp
 def _impact_map_jvp(budget, retry, primals, tangents):
     model, z = primals
     dmodel, dz = tangents
-    zn, info, rec = _search(model, z, budget, retry)
+    zn, info, rec = _batched_search(budget, retry)(model, z)
     rec = jax.tree_util.tree_map(lax.stop_gradient, rec)
 
     def real(t, p):  # integer leaves get float0 tangents: zeros of the float dtype

@@ -1,6 +1,13 @@
 """Benchmarks (``scripts/bench``, or ``python benchmarks/bench.py [args]`` from the repo root):
 speed against accuracy of the impact map.
 
+First the speed table (``--speed-only`` alone), one run on the same 2²⁰ states for every
+row: the hand-written compiled scalar loop (benchmarks/scalar_baseline.py, numba, both
+cores; left out without numba), ``impact_map`` on the batch in float64, ``jax.vmap`` of it
+over single states, the batch in float32, each with its ratios and accuracy; then the
+transition-matrix pipeline against the bare map on its own test points
+(results/bench/speed.{md,json}).
+
 For float64 and float32 and a few iteration budgets, maps a batch of about a
 million states spread over the region the attractor occupies, and measures maps
 per second and the error against a float64 high-budget reference: impact time
@@ -41,7 +48,7 @@ import numpy as np
 
 from vibrojax import Map, maps
 from vibrojax.drill_analysis import attractor_region_states, box_map
-from vibrojax.internal import map_constants, run_legs, start_legs
+from vibrojax.internal import flight_legs, legs, map_constants, run_legs, start_legs
 from vibrojax.models.free_mass import DEFAULT_RETRY, FreeMassDrill, Status, impact_map
 
 
@@ -104,21 +111,91 @@ def bench_impact_map(n: int = 2**20, budgets=(6, 8, 10, 16), repeats: int = 3):
     return rows
 
 
-def profile(n: int = 2**20, budget: int = 10):
-    """Seconds spent in setup, the certified iterations, retries and the finish."""
+SPEED_HEADER = ("| implementation | Mmaps/s | × scalar loop | × batched float64 | iters | "
+                "t rel max | t rel median | phase max | seq diff | BUDGET |\n"
+                "|---|---|---|---|---|---|---|---|---|---|")
+
+
+def bench_speed(n: int = 2**20, repeats: int = 3) -> list[dict]:
+    """One run, the same ``n`` states for every row (the attractor's region, float64): the
+    compiled scalar loop (benchmarks/scalar_baseline.py: numba, both cores, early exit per
+    lane; left out when numba is not installed), ``impact_map`` on the batch in float64,
+    ``jax.vmap`` of it over single states, the batch in float32, each with its accuracy
+    against the float64 reference at budget 48 with deep retry tiers; then the whole
+    transition-matrix pipeline against the bare map on its own test points."""
+    import types
+
+    import scalar_baseline
+
+    model = FreeMassDrill()
+    z64 = jnp.asarray(attractor_region_states(n))
+    ref = impact_map(model, z64, budget=48, retry=((1024, 1 / 8), (16384, 1 / 256)))
+    rows = []
+
+    def row(name, seconds, zn, info):
+        r = {"implementation": name, "n": n, "seconds": seconds, "maps_per_s": n / seconds,
+             "mean_iterations": float(np.mean(np.asarray(info.iterations)))}
+        r.update(_errors(zn, info, *ref))
+        rows.append(r)
+
+    if scalar_baseline.available():
+        f = scalar_baseline.make_scalar_map(model)
+        z = np.asarray(z64)
+        f(z[:64])  # compile
+        dt = min(_timed(lambda: f(z)) for _ in range(repeats))
+        zs, status, flight, hits, iters = f(z)
+        row("scalar loop (numba, early exit, all cores)", dt, zs, types.SimpleNamespace(
+            status=status, deflector_hits=hits, flight_time=flight, iterations=iters))
+    else:
+        print("(numba not installed: no scalar baseline; pip install numba)")
+    one = lambda z: impact_map(model, z)
+    for name, fn, z in (("impact_map, batch, float64", jax.jit(one), z64),
+                        ("jax.vmap(impact_map), float64", jax.jit(jax.vmap(one)), z64),
+                        ("impact_map, batch, float32", jax.jit(one), z64.astype(jnp.float32))):
+        row(name, _time(fn, z, repeats=repeats), *fn(z))
+    base = rows[0]["maps_per_s"] if scalar_baseline.available() else None
+    b64 = next(r for r in rows if r["implementation"].endswith("batch, float64"))["maps_per_s"]
+    for r in rows:
+        r["vs_scalar"] = r["maps_per_s"] / base if base else None
+        r["vs_batched"] = r["maps_per_s"] / b64
+    return rows
+
+
+def _timed(fn):
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def _fmt_speed(r):
+    vs = f"{r['vs_scalar']:.2f}" if r.get("vs_scalar") else "–"
+    return (f"| {r['implementation']} | {r['maps_per_s'] / 1e6:.3f} | {vs} | "
+            f"{r['vs_batched']:.2f} | {r['mean_iterations']:.2f} | {r['t_rel_max']:.2e} | "
+            f"{r['t_rel_median']:.2e} | {r['phase_abs_max']:.2e} | {r['seq_diff_frac']:.2e} | "
+            f"{r['budget_frac']:.1e} |")
+
+
+def profile(n: int = 2**20, budget: int = 8):
+    """Seconds spent in setup, the flight loop (the budget's iterations over the whole
+    batch), the general pass with the retry tiers, and the finish; and the general leg
+    machine's cost per lane and iteration for comparison (the loop the map ran before the
+    flight loop)."""
     model = FreeMassDrill()
     z = jnp.asarray(attractor_region_states(n))
     k = map_constants(model, z.dtype)
     ell, _, vel = model.scales()
     zd = jnp.stack([z[:, 0], z[:, 1] / ell, z[:, 2] / vel, z[:, 3] / vel], axis=-1)
-    t_init = _time(jax.jit(lambda zd: start_legs(k, zd)[0]), zd)
-    t_loop = _time(jax.jit(lambda zd: run_legs(k, start_legs(k, zd)[0], budget)), zd) - t_init
+    start = lambda zd: start_legs(k, zd)[0]
+    t_init = _time(jax.jit(start), zd)
+    t_loop = _time(jax.jit(lambda zd: flight_legs(k, start(zd), budget, budget)), zd) - t_init
+    t_general = _time(jax.jit(lambda zd: run_legs(k, start(zd), budget)), zd) - t_init
+    t_legs = _time(jax.jit(lambda zd: legs(k, start(zd), budget, DEFAULT_RETRY)), zd) - t_init
     t_full = _time(jax.jit(lambda z: impact_map(model, z, budget=budget)), z)
-    t_noretry = _time(jax.jit(lambda z: impact_map(model, z, budget=budget, retry=())), z)
-    return {"n": n, "budget": budget, "setup_s": t_init, "iterations_s": t_loop,
+    return {"n": n, "budget": budget, "setup_s": t_init, "flight_loop_s": t_loop,
             "ns_per_lane_iteration": t_loop / (n * budget) * 1e9,
-            "retry_s": t_full - t_noretry, "finish_s": t_noretry - t_init - t_loop,
-            "total_s": t_full}
+            "general_machine_ns_per_lane_iteration": t_general / (n * budget) * 1e9,
+            "general_pass_and_retry_s": t_legs - t_loop,
+            "finish_s": t_full - t_init - t_legs, "total_s": t_full}
 
 
 def _fmt_row(r):
@@ -187,6 +264,8 @@ def main(argv=None):
     ap.add_argument("--budgets", default="6,8,10,16")
     ap.add_argument("--out", default="results/bench")
     ap.add_argument("--skip-pipeline", action="store_true")
+    ap.add_argument("--speed-only", action="store_true",
+                    help="only the speed table (scalar loop, batched, vmap, float32, pipeline)")
     ap.add_argument("--sweep-only", action="store_true",
                     help="only the parameter-sweep throughput (1000 designs)")
     ap.add_argument("--skip-sweep", action="store_true")
@@ -233,25 +312,43 @@ def main(argv=None):
         print(f"written: {args.out}/sweep.md, {args.out}/sweep.json\n")
         if args.sweep_only:
             return
+    print(f"impact map speed, one run on {args.n} states, machine: {machine}")
+    print("errors against float64 with budget 48 and retry tiers to 16384; t rel: |Δt|/flight time")
+    print(SPEED_HEADER)
+    speed = bench_speed(args.n)
+    for r in speed:
+        print(_fmt_speed(r), flush=True)
+    pipe = None
+    if not args.skip_pipeline:
+        pipe = _pipeline()
+        print(f"| pipeline (transition_matrix on the drill, depth 12, 256 points per box) | "
+              f"{pipe['pipeline_points_per_s'] / 1e6:.3f} | | | | | | | | | "
+              f"(bare map on the same test points {pipe['map_points_per_s'] / 1e6:.3f} M/s: "
+              f"pipeline / map = {pipe['ratio']:.2f})")
+    with open(f"{args.out}/speed.json", "w") as fh:
+        json.dump({"machine": machine, "speed": speed, "pipeline": pipe}, fh, indent=1)
+    with open(f"{args.out}/speed.md", "w") as fh:
+        fh.write(f"machine: {machine}, {args.n} states\n\n{SPEED_HEADER}\n"
+                 + "\n".join(_fmt_speed(r) for r in speed) + "\n")
+        if pipe:
+            fh.write(f"\npipeline: {pipe['pipeline_points_per_s'] / 1e6:.3f} M test points/s, "
+                     f"bare map on the same points {pipe['map_points_per_s'] / 1e6:.3f} M/s, "
+                     f"ratio {pipe['ratio']:.2f}\n")
+    print(f"written: {args.out}/speed.md, {args.out}/speed.json\n")
+    if args.speed_only:
+        return
     print(f"impact map: {args.n} states, machine: {machine}")
     print("errors against float64 with budget 48 and retry tiers to 16384; t rel: |Δt|/flight time")
     print(HEADER)
     rows = bench_impact_map(args.n, tuple(int(b) for b in args.budgets.split(",")))
     prof = profile(args.n)
-    print("\nprofile (float64, budget 10):", json.dumps(prof, indent=1))
+    print("\nprofile (float64, budget 8):", json.dumps(prof, indent=1))
     result = {"machine": machine, "impact_map": rows, "profile": prof}
-    if not args.skip_pipeline:
-        try:
-            from vibrojax.transfer import pipeline_throughput  # noqa: F401
-            result["pipeline"] = _pipeline()
-            print("\npipeline:", json.dumps(result["pipeline"], indent=1))
-        except (ImportError, AttributeError, TypeError) as exc:  # engine bench optional
-            print(f"pipeline bench skipped: {exc!r}")
     with open(f"{args.out}/impact_map.json", "w") as fh:
         json.dump(result, fh, indent=1)
     with open(f"{args.out}/impact_map.md", "w") as fh:
         fh.write(f"machine: {machine}\n\n{HEADER}\n" + "\n".join(_fmt_row(r) for r in rows) + "\n")
-        fh.write("\nprofile (float64, budget 10): " + json.dumps(prof) + "\n")
+        fh.write("\nprofile (float64, budget 8): " + json.dumps(prof) + "\n")
     print(f"\nwritten: {args.out}/impact_map.md, {args.out}/impact_map.json")
     if not args.skip_engine and importlib.util.find_spec("CMGDB") is not None:
         _engine(args, machine)

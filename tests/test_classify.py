@@ -386,8 +386,10 @@ def test_drill_lyapunov_matches_a_renormalised_two_orbit_estimate(bouncing):
     # there matches Richardson differences to 5e-9, and the one test above checks that)
     assert np.abs(logs - bouncing.logs[:, 0]).max() < 3e-3
     assert np.median(np.abs(logs - bouncing.logs[:, 0])) < 1e-5
-    np.testing.assert_allclose(bouncing.per_step[0], logs.mean(), rtol=1e-6)
-    np.testing.assert_allclose(bouncing.per_second[0], logs.sum() / np.sum(flight), rtol=1e-6)
+    # the means differ by the per-step differences' mean: one re-impact step of 1e-3 in
+    # 300 moves it by ~4e-6 (which steps are re-impacts depends on the orbit's rounding)
+    np.testing.assert_allclose(bouncing.per_step[0], logs.mean(), rtol=1e-5)
+    np.testing.assert_allclose(bouncing.per_second[0], logs.sum() / np.sum(flight), rtol=1e-5)
     assert bouncing.per_step[0] > 1.0  # chaotic: a single orbit's value, not a result
 
 

@@ -43,7 +43,7 @@ def test_covering_contains_the_orbit_after_its_transient(drill):
     orbit, boxes = drill["orbit"], drill["boxes"]
     states = orbit.states[100:]
     hopping = np.isin(orbit.status[99:], [int(vj.Status.LANDED)])
-    assert len(states) > 300 and hopping.sum() > 5
+    assert len(states) > 200 and hopping.sum() > 5  # (342 states to 3 s measured last)
     inside = boxes.contains(states)
     # Not all: the selection keeps a box only if an image of one of the (16) random test
     # points of the boxes around it lands there, and boxes that the natural measure

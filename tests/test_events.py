@@ -91,3 +91,57 @@ def test_taylor_shift_small_steps_no_cancellation():
     assert abs(float(out[0]) - float(ex)) <= 1e-14 * abs(float(ex))
     # the naive closed form cancels catastrophically here (the point of the shift)
     assert abs(exact - float(ex)) > 1e-8 * abs(float(ex))
+
+
+def test_pi_over_two_parts():
+    """The Cody–Waite parts of `trig` sum to π/2 (300-bit arithmetic), the leading ones
+    with few enough bits that q·part is exact for the quotients the reduction allows."""
+    import mpmath
+
+    from vibrojax.events import _PIO2_PARTS
+
+    mpmath.mp.prec = 300
+    for size, (p1, p2, p3), qbits, tol in ((8, _PIO2_PARTS[8], 20, 2.0**-120),
+                                           (4, _PIO2_PARTS[4], 12, 2.0**-45)):
+        assert abs(mpmath.mpf(p1) + p2 + p3 - mpmath.pi / 2) < tol, size
+        for p in (p1, p2):  # at most 53 − 20 (float64), 24 − 12 (float32) significant bits
+            mant = abs(float(p))
+            while mant != int(mant):
+                mant *= 2.0
+            assert int(mant).bit_length() <= (53 if size == 8 else 24) - qbits, (size, p)
+
+
+@pytest.mark.parametrize("dtype, ulps", [(jnp.float64, 3.0), (jnp.float32, 24.0)])
+def test_trig_against_mpmath(dtype, ulps):
+    """sin x, cos x and 1 − cos x of `trig` to a few ulp of each value (relative) from
+    1e-9 to 1e5 rad (6e3 in float32), multiples of π/2 included; the float32 bound is wider
+    next to those multiples, where r = x − qπ/2 itself is tiny."""
+    import mpmath
+
+    from vibrojax.events import trig
+
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-1, 1, 3000) * 10 ** rng.uniform(-9, 5, 3000)
+    x = np.concatenate([x, np.arange(-60, 61) * np.pi / 2, [0.0, np.pi / 4, -np.pi / 4]])
+    x = x.astype(dtype)
+    if dtype == jnp.float32:
+        x = x[np.abs(x) < 6e3]
+    got = [np.asarray(v, np.float64) for v in trig(jnp.asarray(x))]
+    mpmath.mp.prec = 120
+    exact = np.array([[float(f(mpmath.mpf(float(v)))) for f in
+                       (mpmath.sin, mpmath.cos, lambda t: 2 * mpmath.sin(t / 2) ** 2)]
+                      for v in x])
+    eps = float(jnp.finfo(dtype).eps)
+    tiny = float(jnp.finfo(dtype).tiny)
+    for j, name in enumerate(("sin", "cos", "1 - cos")):
+        rel = np.abs(got[j] - exact[:, j]) / np.maximum(np.abs(exact[:, j]), tiny)
+        assert rel.max() <= ulps * eps, (name, rel.max() / eps, x[np.argmax(rel)])
+    # and the shift's sin h − h: relative accuracy below 0.25 (the series), absolute
+    # (relative to h, the size of the terms it enters beside) above, where it is sin h − h
+    from vibrojax.events import shift_trig
+
+    h = np.geomspace(1e-8, 3.0, 200).astype(dtype)
+    smx = np.asarray(shift_trig(jnp.asarray(h))[2], np.float64)
+    ref = np.array([float(mpmath.sin(mpmath.mpf(float(v))) - mpmath.mpf(float(v))) for v in h])
+    scale = np.where(h < 0.25, np.abs(ref), h)
+    assert np.max(np.abs(smx - ref) / scale) <= 8 * eps

@@ -37,9 +37,18 @@ def _check_orbit(model, z0, n, n_ref=60, t_end=None):
 
 @pytest.mark.parametrize("mu", [1.0, 10.0, 1e6])
 def test_extreme_mass_ratios(mu):
-    orb = _check_orbit(vj.FreeMassDrill(mass_ratio=mu), SEED_Z0, 400)
-    if mu == 10.0:  # a heavy ball: the pinch separates and relaunches it, nothing lands
-        assert np.any(orb.status == Status.PINCH) and not np.any(orb.status == Status.LANDED)
+    model = vj.FreeMassDrill(mass_ratio=mu)
+    _check_orbit(model, SEED_Z0, 400)
+    if mu == 10.0:
+        # a heavy ball: the tip landing on it pinches; where the pinch separates, it
+        # relaunches the ball (an ordinary impact next), from every release phase
+        z = jnp.asarray(vj.drill_analysis.release_states(
+            model, np.linspace(0, 2 * np.pi, 32, endpoint=False)))
+        z1, i1 = vj.impact_map(model, z)
+        pinched = np.asarray(i1.status) == Status.PINCH
+        assert pinched.sum() >= 8 and np.all(np.isin(i1.status, [Status.PINCH, Status.LANDED]))
+        _, i2 = vj.impact_map(model, z1)
+        assert np.all(np.asarray(i2.status)[pinched] == Status.OK)
 
 
 @pytest.mark.parametrize("a1,a2", [(0.0, 0.7), (1.0, 0.7), (0.9, 0.0), (0.9, 1.0), (0.0, 0.0)])

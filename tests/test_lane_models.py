@@ -116,25 +116,40 @@ def test_vmap_over_states_is_the_batched_call():
     # vmap over a batch axis of batches (the inner call already batched)
     _assert_same(jax.jit(jax.vmap(one))(Z.reshape(8, 64, 4)),
                  jax.tree_util.tree_map(lambda x: x.reshape((8, 64) + x.shape[1:]), batched))
-    # gradients through the vmapped map: the state Jacobian lane by lane
+    # gradients through the vmapped map: the state Jacobian lane by lane (to rounding,
+    # amplified next to grazing, where the derivative grows like 1/sqrt)
     out = lambda z: one(z)[0][..., 2] + one(z)[1].deflector_impulse
-    g = jax.jit(jax.vmap(jax.grad(out)))(Z[:32])
-    J = jax.jit(jax.jacfwd(out))(Z[:32])
-    np.testing.assert_allclose(np.asarray(g), np.asarray(jnp.einsum("iij->ij", J)), rtol=1e-12,
-                               atol=0)
+    g = np.asarray(jax.jit(jax.vmap(jax.grad(out)))(Z[:32]))
+    J = np.asarray(jnp.einsum("iij->ij", jax.jit(jax.jacfwd(out))(Z[:32])))
+    scale = np.abs(J).max(axis=1, keepdims=True)
+    np.testing.assert_allclose(g / scale, J / scale, rtol=0, atol=1e-8)
+
+
+def _assert_close(a, b):
+    (za, ia), (zb, ib) = a, b
+    np.testing.assert_array_equal(np.asarray(ia.status), np.asarray(ib.status))
+    np.testing.assert_array_equal(np.asarray(ia.deflector_hits), np.asarray(ib.deflector_hits))
+    scale = np.array([1.0, 1e-3, 1.0, 1.0])
+    np.testing.assert_allclose(np.asarray(za) / scale, np.asarray(zb) / scale, rtol=0,
+                               atol=1e-9)
 
 
 def test_vmap_over_models_is_the_per_lane_call():
-    """vmap over designs (a model field mapped, states mapped or shared) is the per-lane
-    model's batched call, and the design gradient is the per-lane one."""
+    """vmap over designs (a model field mapped, states mapped or shared) is batched lane by
+    lane (vmap's own batching: a design's rounding must not depend on the other designs in
+    the call); it agrees with the per-lane model's batched call, and the design gradient
+    with the per-lane one."""
     model = vj.FreeMassDrill()
     Z = jnp.asarray(_states(200.0)[:256])
     mus = jnp.linspace(100.0, 400.0, 8)
     f = lambda mu, z: vj.impact_map(eqx.tree_at(lambda m: m.mass_ratio, model, mu), z)
     per_lane = jax.jit(f)(mus[:, None], Z.reshape(8, 32, 4))
-    _assert_same(jax.jit(jax.vmap(f))(mus, Z.reshape(8, 32, 4)), per_lane)
+    _assert_close(jax.jit(jax.vmap(f))(mus, Z.reshape(8, 32, 4)), per_lane)
     shared = jax.jit(jax.vmap(f, in_axes=(0, None)))(mus, Z[:32])
-    _assert_same(shared, jax.jit(f)(mus[:, None], jnp.broadcast_to(Z[:32], (8, 32, 4))))
+    _assert_close(shared, jax.jit(f)(mus[:, None], jnp.broadcast_to(Z[:32], (8, 32, 4))))
+    # and a design comes out the same alone as beside the others (bit for bit)
+    _assert_same(jax.tree_util.tree_map(lambda x: x[:2], jax.jit(jax.vmap(f))(mus, Z.reshape(8, 32, 4))),
+                 jax.jit(jax.vmap(f))(mus[:2], Z.reshape(8, 32, 4)[:2]))
     dmu = lambda mu, z: jnp.sum(f(mu, z)[0][..., 2])
     g = jax.jit(jax.vmap(jax.grad(dmu)))(mus, Z.reshape(8, 32, 4))
     ref = [jax.grad(dmu)(mus[i], Z.reshape(8, 32, 4)[i]) for i in range(3)]

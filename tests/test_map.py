@@ -61,23 +61,30 @@ def test_invalid_states_get_status_and_are_returned(model):
 
 # --- laws at every impact -------------------------------------------------------------------
 def test_restitution_and_momentum_at_plunger_impacts(model, orbit):
+    """On the seed's orbit and on one step from 4096 states over the attractor's region
+    (a chaotic orbit's own legs depend on rounding; the population's do not)."""
     mu, a1 = 200.0, 0.9
     g, a = 9.81, 10.0
-    Z, info = orbit.states, orbit.info
+    Zp = vj.drill_analysis.attractor_region_states(4096)
+    Zn, info_p = vj.impact_map(model, jnp.asarray(Zp))
+    Z0 = np.concatenate([orbit.states[:-1], Zp])
+    Z1 = np.concatenate([orbit.states[1:], np.asarray(Zn)])
+    info = jax.tree_util.tree_map(lambda x, y: np.concatenate([np.asarray(x), np.asarray(y)]),
+                                  orbit.info, info_p)
     st = np.asarray(info.status)
     T = np.asarray(info.flight_time)
     ok = np.isin(st, [Status.OK, Status.GRAZING, Status.STICKING])
-    assert ok.sum() > 100
-    ph, _x, xd, yd = Z[1:].T
+    assert ok.sum() > 1000
+    ph, _x, xd, yd = Z1.T
     p_after = xd + model.u0 * model.omega * np.sin(ph)
     # restitution: relative velocity after = α1 · approach speed
     np.testing.assert_allclose((p_after - yd)[ok], a1 * np.asarray(info.impact_speed)[ok],
                                rtol=1e-9, atol=1e-12)
     # momentum: legs without deflector impacts have ẏ⁻ = ẏ − gT and ẋ⁻ = ẋ − (g+a)T
     nohit = ok & (np.asarray(info.deflector_hits) == 0)
-    assert nohit.sum() > 10
-    before = (Z[:-1, 3] - g * T) + mu * (Z[:-1, 2] - (g + a) * T)
-    after = Z[1:, 3] + mu * Z[1:, 2]
+    assert nohit.sum() > 100
+    before = (Z0[:, 3] - g * T) + mu * (Z0[:, 2] - (g + a) * T)
+    after = Z1[:, 3] + mu * Z1[:, 2]
     np.testing.assert_allclose(after[nohit], before[nohit], rtol=1e-12, atol=1e-12)
 
 

@@ -52,8 +52,8 @@ def _tip(z):
 def _pad(states):
     states = np.asarray(states, float)
     assert len(states) <= N_STATES
-    # pad with the first state (not a squeezed one: at most N/8 squeezed lanes are
-    # resolved per batch, the others return BUDGET)
+    # pad with the first state (not a squeezed one: squeezed lanes are resolved N/8 per
+    # round, so many would add rounds)
     return np.concatenate([states, np.repeat(states[:1], N_STATES - len(states), 0)])
 
 
@@ -172,6 +172,31 @@ def test_squeezed_ball_is_sequential_under_both_rules(rule):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_every_squeezed_ball_is_resolved_whatever_the_batch():
+    """A batch of squeezed balls only (far more than the N/8 resolved per round): every
+    lane resolved, and each exactly as when it is mapped alone, so that a lane's outcome
+    does not depend on what else is in its batch (a design comes out the same in whichever
+    process's part of a sweep it is)."""
+    model = _model(50.0, "sequential")
+    rng = np.random.default_rng(4)
+    pairs = ((-0.0517, -0.2971), (0.0, -0.5), (-0.3, -0.31))
+    states = np.array([_state(ph, 1e-10 * ELL, tip * f, ydot * f) for ph, (tip, ydot), f in
+                       zip(rng.uniform(0, 2 * np.pi, 64), (pairs[i] for i in rng.integers(0, 3, 64)),
+                           rng.uniform(0.5, 1.5, 64))])
+    f = jax.jit(vj.impact_map)
+    z, info = f(model, jnp.asarray(states))
+    assert np.all(np.isin(np.asarray(info.status), [Status.PINCH, Status.LANDED])), info.status
+    # the same lanes in other batches: a few alone, the rest behind flights
+    flights = vj.drill_analysis.attractor_region_states(100, 0, model)
+    za, ia = f(model, jnp.asarray(states[:5]))
+    zb, ib = f(model, jnp.asarray(np.concatenate([flights, states[5:]])))
+    np.testing.assert_array_equal(np.concatenate([np.asarray(za), np.asarray(zb)[100:]]),
+                                  np.asarray(z))
+    for x, a, b in zip(info, ia, ib):
+        np.testing.assert_array_equal(np.concatenate([np.asarray(a), np.asarray(b)[100:]]),
+                                      np.asarray(x))
+
+
 @pytest.mark.parametrize("mu", [10.0, 50.0, 200.0])
 def test_simultaneous_values_from_rest_and_carried(mu):
     """Map outputs against the closed forms with λ = the arrival speed it reports."""
@@ -280,7 +305,9 @@ def test_momentum_identity_long_orbit_simultaneous(mu):
     assert orb.times[-1] >= 30.0
     st = orb.status
     assert not np.any(np.isin(st, [Status.BUDGET, Status.INVALID, Status.STUCK]))
-    assert (st == Status.PINCH).sum() > 20  # the hopping regime is reached and covered
+    # the hopping regime is reached and covered (how often depends on the orbit's rounding:
+    # 14 to 40 pinches measured)
+    assert (st == Status.PINCH).sum() > 10
     a, b = orb.momentum_balance()
     np.testing.assert_allclose(a, b, rtol=1e-10)
     Z, T = orb.states, np.asarray(orb.info.flight_time)
@@ -342,14 +369,21 @@ def test_chatter_bound_closed_form_and_edges():
 def test_seed_orbit_mu50_no_longer_stalls():
     """The defect: at μ = 50 the seed's orbit fell into a zero-time PINCH loop (tip at
     rest on the ball, ~1e-13 s per step) and ran to max_steps. Now the chatter closes
-    into a plastic landing and the orbit reaches t_end in a few hundred steps."""
-    orb = simulate(vj.FreeMassDrill(mass_ratio=50.0), SEED_Z0, t_end=3.0, max_steps=100_000)
-    st = orb.status
-    assert orb.times[-1] >= 3.0 and len(orb) < 100_000
-    assert Status.LANDED in st and Status.PINCH in st
-    assert not np.any(np.isin(st, [Status.BUDGET, Status.INVALID, Status.STUCK]))
-    a, b = orb.momentum_balance()
-    np.testing.assert_allclose(a, b, rtol=1e-10)
+    into a plastic landing and the orbit reaches t_end in a few hundred steps. Checked on
+    the seed's orbit (whose own legs depend on rounding: it need not reach a pinch) and on
+    orbits from the tip at rest on the ball (the defect's state), which pinch and land."""
+    model = vj.FreeMassDrill(mass_ratio=50.0)
+    releases = np.asarray(vj.drill_analysis.release_states(model, np.array([0.5, 4.0])))
+    seen = set()
+    for z0, t_end in ((SEED_Z0, 3.0), (releases[0], 1.0), (releases[1], 1.0)):
+        orb = simulate(model, z0, t_end=t_end, max_steps=100_000)
+        st = orb.status
+        assert orb.times[-1] >= t_end and len(orb) < 2000
+        assert not np.any(np.isin(st, [Status.BUDGET, Status.INVALID, Status.STUCK]))
+        a, b = orb.momentum_balance()
+        np.testing.assert_allclose(a, b, rtol=1e-10)
+        seen |= set(np.unique(st).tolist())
+    assert Status.LANDED in seen and Status.PINCH in seen
 
 
 def _seed_kind(n, seed):

@@ -31,6 +31,8 @@ with (cos φ, sin φ) carried along by rotation.
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -45,6 +47,7 @@ __all__ = [
     "shift_trig",
     "sin_minus_x",
     "taylor_shift",
+    "trig",
 ]
 
 
@@ -103,17 +106,77 @@ def contact_step(g0, g1, c2, amp, cphi, sphi, kappa_tol):
     return jnp.maximum(safe_step(g0, g1, c2, amp, cphi, sphi), jnp.maximum(h_cub, h_qua))
 
 
-def sin_minus_x(h):
-    """sin(h) − h without cancellation (Taylor series for |h| < 0.25)."""
+# π/2 in three parts for the Cody–Waite reduction x = q·π/2 + r: the first two carry few
+# enough bits that q·part is exact for |q| < 2^20 (float64) or 2^12 (float32), so r has
+# the relative accuracy of the format up to |x| ≈ 1.6e6 (6.4e3 in float32); beyond, its
+# error stays below ulp(x), the rounding x itself carries. tests/test_events.py checks the
+# parts against π/2 in 300-bit arithmetic.
+_PIO2_PARTS = {
+    8: (float.fromhex("0x1.921fb54400000p+0"), float.fromhex("0x1.0b4611a600000p-34"),
+        float.fromhex("0x1.3198a2e037073p-69")),
+    4: (float.fromhex("0x1.9200000000000p+0"), float.fromhex("0x1.fb40000000000p-12"),
+        float.fromhex("0x1.4442d20000000p-24")),
+}
+# Taylor coefficients on |r| ≤ π/4: sin r = r Σ s_k r^2k, 1 − cos r = r² Σ c_k r^2k;
+# the first omitted terms are below 1e-19 (float64, 9 terms) and 3e-9 (float32, 5 terms)
+# relative.
+_SIN = tuple((-1) ** j / math.factorial(2 * j + 1) for j in range(9))
+_OMC = tuple((-1) ** j / math.factorial(2 * j + 2) for j in range(9))
+
+
+def _horner(x, coefs):
+    acc = coefs[-1]
+    for c in coefs[-2::-1]:
+        acc = c + x * acc
+    return acc
+
+
+def trig(x):
+    """(sin x, cos x, 1 − cos x), each to a few ulp and without cancellation, in
+    vectorizable arithmetic (no library calls; the map's loop evaluates them for every
+    lane and step, and XLA's float64 sin/cos on CPU are scalar library calls, ~12× the
+    cost of this).
+
+    Cody–Waite reduction x = q·π/2 + r, |r| ≤ π/4, Taylor polynomials of sin r and
+    1 − cos r, and the quadrant's identities: for q ≡ 0, 1, 2, 3 (mod 4),
+    sin x = s, c, −s, −c and cos x = c, −s, −c, s (s = sin r, c = cos r), where
+    1 − cos x = 1 − c, 1 + s, 2 − (1 − c), 1 − s never subtracts nearly equal numbers.
+    """
+    x = jnp.asarray(x)
+    wide = jnp.finfo(x.dtype).bits > 32
+    p1, p2, p3 = _PIO2_PARTS[8 if wide else 4]
+    n = 9 if wide else 5
+    q = jnp.round(x * (2.0 / math.pi))
+    r = ((x - q * p1) - q * p2) - q * p3
+    r2 = r * r
+    s = r + r * r2 * _horner(r2, _SIN[1:n])
+    omc = r2 * _horner(r2, _OMC[:n])
+    c = 1.0 - omc
+    quad = q - 4.0 * jnp.floor(0.25 * q)  # q mod 4, exact
+    odd = (quad == 1.0) | (quad == 3.0)
+    upper = quad >= 2.0  # second half-turn: both signs flip
+    sin_x = jnp.where(odd, c, s)
+    cos_x = jnp.where(odd, -s, c)
+    sin_x = jnp.where(upper, -sin_x, sin_x)
+    cos_x = jnp.where(upper, -cos_x, cos_x)
+    omc_x = jnp.where(quad == 0.0, omc, jnp.where(quad == 1.0, 1.0 + s,
+                                                  jnp.where(quad == 2.0, 2.0 - omc, 1.0 - s)))
+    return sin_x, cos_x, omc_x
+
+
+def sin_minus_x(h, sin_h=None):
+    """sin(h) − h without cancellation (Taylor series for |h| < 0.25); ``sin_h`` may
+    carry sin h when the caller has it."""
     h2 = h * h
     series = -h * h2 / 6.0 * (1.0 - h2 / 20.0 * (1.0 - h2 / 42.0 * (1.0 - h2 / 72.0 * (1.0 - h2 / 110.0))))
-    return jnp.where(jnp.abs(h) < 0.25, series, jnp.sin(h) - h)
+    sin_h = trig(h)[0] if sin_h is None else sin_h
+    return jnp.where(jnp.abs(h) < 0.25, series, sin_h - h)
 
 
 def shift_trig(h):
-    """(sin h, 1 − cos h, sin h − h), each without cancellation."""
-    s2 = jnp.sin(0.5 * h)
-    return jnp.sin(h), 2.0 * s2 * s2, sin_minus_x(h)
+    """(sin h, 1 − cos h, sin h − h), each without cancellation (`trig`)."""
+    sh, _, omc = trig(h)
+    return sh, omc, sin_minus_x(h, sh)
 
 
 def taylor_shift(g0, g1, c2, amp, cphi, sphi, h, trig=None):

@@ -283,7 +283,19 @@ def _over_designs(fn, models, vectorize: bool):
     if not vectorize:
         one = jax.tree_util.tree_map(lambda v: v[0], models)
         return lambda z: jax.tree_util.tree_map(lambda a: a[None], fn(one, z[0]))
-    return lambda z: jax.vmap(fn)(models, z)
+
+    def run(z):
+        if z.shape[0] == 1:
+            # A lone design (one process's share of a sweep) is vmapped as two copies:
+            # XLA compiles a size-1 batch axis away, and the code it then generates can
+            # round differently (measured: 1e-11 after the retry tiers on a μ = 2 design,
+            # then a different chaotic orbit) from the same design's row in a larger batch.
+            two = jax.tree_util.tree_map(lambda v: jnp.concatenate([v, v]), models)
+            out = jax.vmap(fn)(two, jnp.concatenate([z, z]))
+            return jax.tree_util.tree_map(lambda a: a[:1], out)
+        return jax.vmap(fn)(models, z)
+
+    return run
 
 
 @functools.partial(jax.jit, static_argnames=("n_impacts", "discard", "budget", "vectorize"))

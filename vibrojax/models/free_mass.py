@@ -552,8 +552,7 @@ def _start_state(k: _Consts, z, cph, sph) -> _Start:
 
 def start_legs(k: _Consts, z):
     one = _opaque_one(z)
-    cph, sph = materialize(lambda p: (jnp.cos(p), jnp.sin(p)), (jnp.mod(z[..., 0], TWO_PI),),
-                           one)
+    cph, sph = materialize(lambda p: (jnp.cos(p), jnp.sin(p)), (jnp.mod(z[..., 0], TWO_PI),), one)
     st = _start_state(k, z, cph, sph)
     ph, U, Vy, p, r, carry, squeeze, resting = st.ph, st.U, st.Vy, st.p, st.r, st.carry, \
         st.squeeze, st.resting
@@ -580,9 +579,10 @@ def start_legs(k: _Consts, z):
     return c, valid, carry, squeeze, p, zc
 
 
-def _iterate(k: _Consts, c: _Carry) -> _Carry:
-    """One certified step of every unfinished lane (see vibrojax.events)."""
-    act = ~c.done
+def _iterate(k: _Consts, c: _Carry, cap=None) -> _Carry:
+    """One certified step of every unfinished lane (see vibrojax.events) whose iteration
+    count is below ``cap`` (None: no cap)."""
+    act = ~c.done if cap is None else ~c.done & (c.iters < cap)
     c2 = _by_kind(c.kind, k.c2)
     amp = _by_kind(c.kind, k.amp)
     one = _opaque_one(c.iters)
@@ -607,7 +607,8 @@ def _iterate(k: _Consts, c: _Carry) -> _Carry:
     h, converged, at_end, forced = materialize(
         step, (c.g0, c.g1, c2, amp, c.cph, c.sph, c.zeno, c.s, c.rem), one)
     g0, g1, cph, sph = materialize(
-        lambda *a: taylor_shift(*a, shift_trig(a[-1])), (c.g0, c.g1, c2, amp, c.cph, c.sph, h), one)
+        taylor_shift, (c.g0, c.g1, c2, amp, c.cph, c.sph, h, materialize(shift_trig, (h,), one)),
+        one)
     ph = jnp.mod(c.ph + h, TWO_PI)
     s = c.s + h
     rem = c.rem - h
@@ -618,16 +619,10 @@ def _iterate(k: _Consts, c: _Carry) -> _Carry:
     # Deflector impact at the end of a flight segment.
     bounce = at_end & (c.kind == Leg.FLIGHT) & ~converged
     vin = c.vin
-    w = k.a2 * vin
-    U0 = g0
     U1 = g1 - vin
-    hw = w * w / (2.0 * k.eps_g)
+    close, w = materialize(lambda *a: _rest_test(k, *a), (g0, g1, vin, cph, sph, bounce), one)
     t_rest = jnp.where(k.a2 < 1.0, 2.0 * w / (k.eps_g * jnp.where(k.a2 < 1.0, 1.0 - k.a2, 1.0)),
                        jnp.inf)
-    close = materialize(
-        lambda U0, U1, cph, sph, bounce: bounce & (U0 - hw >= 0) & (
-            (safe_step(U0 - hw, U1, k.c2[1], k.A, cph, sph) >= t_rest) | (w <= 0)),
-        (U0, U1, cph, sph, bounce), one)
     hits = c.hits + bounce.astype(jnp.int32)
     imp = imp + jnp.where(bounce, (1.0 + k.a2) * vin, 0.0)
     eng = c.eng + jnp.where(bounce, 0.5 * (1.0 - k.a2 * k.a2) * vin * vin, 0.0)
@@ -653,14 +648,141 @@ def _iterate(k: _Consts, c: _Carry) -> _Carry:
     return jax.tree_util.tree_map(lambda n, o: jnp.where(act, n, o), new, c)
 
 
-def run_legs(k: _Consts, c: _Carry, n: int) -> _Carry:
-    """At most n iterations; stops early once every lane is done (cheap for small
-    batches, as in `simulate`, and for the gathered retry buffers)."""
+def run_legs(k: _Consts, c: _Carry, n: int, cap=None) -> _Carry:
+    """At most n iterations of the general leg machine (every leg kind), each lane up to
+    ``cap`` iterations in all (None: no cap); stops early once every lane is done or
+    capped (cheap for small batches, as in `simulate`, and for gathered buffers)."""
     def cond(state):
         i, cc = state
-        return (i < n) & jnp.any(~cc.done)
+        live = ~cc.done if cap is None else ~cc.done & (cc.iters < cap)
+        return (i < n) & jnp.any(live)
 
-    return lax.while_loop(cond, lambda st: (st[0] + 1, _iterate(k, st[1])), (0, c))[1]
+    return lax.while_loop(cond, lambda st: (st[0] + 1, _iterate(k, st[1], cap)), (0, c))[1]
+
+
+# ---------------------------------------------------------------------------------------------
+# The hot loop: free flight with deflector bounces, the common case, on few arrays.
+# ---------------------------------------------------------------------------------------------
+class _Flight(NamedTuple):
+    """The flight loop's state: `_Carry`'s flight fields (impulse and energy are rebuilt
+    at the end, `_from_flight`)."""
+
+    g0: jax.Array
+    g1: jax.Array
+    cph: jax.Array
+    sph: jax.Array
+    ph: jax.Array
+    s: jax.Array
+    rem: jax.Array
+    vin: jax.Array
+    zeno: jax.Array  #: a leg's pending first step (taken as it is; 0: none)
+    hits: jax.Array
+    done: jax.Array  #: found the plunger contact
+    park: jax.Array  #: a bounce starts a Zeno rest: handed to the general machine
+    iters: jax.Array
+
+
+def _flight_iterate(k: _Consts, f: _Flight, cap) -> _Flight:
+    """One certified step of every flight lane that is not done, parked or capped: the
+    same step, shift, bounce and rest test as `_iterate`'s FLIGHT branch, on 13 arrays
+    instead of 17 and without the other legs' cases. A bounce after which the ball comes
+    to rest before the plunger arrives (`_iterate`'s ``close``) parks the lane just before
+    the bounce."""
+    act = ~f.done & ~f.park & (f.iters < cap)
+    c2, amp = k.c2[Leg.FLIGHT], k.amp[Leg.FLIGHT]
+    one = _opaque_one(f.iters)
+
+    def step(g0, g1, cph, sph, s, rem, zeno):
+        h = safe_step(g0, g1, c2, amp, cph, sph)
+        # a pending first step is taken as it is, without the convergence test
+        forced = zeno > 0
+        converged = (h <= 16.0 * k.eps * s) & ~forced
+        h = jnp.where(forced, zeno, h)
+        at_end = h >= rem
+        lip = 2.0 * jnp.abs(c2) + amp
+        near = (~forced & ~converged & ~at_end & (g1 < 0)
+                & (lip * h * h <= -g1 * 16.0 * k.eps * (s + h)))
+        return jnp.where(converged, 0.0, jnp.minimum(h, rem)), converged | near, at_end & ~converged
+
+    h, found, bounce = materialize(step, (f.g0, f.g1, f.cph, f.sph, f.s, f.rem, f.zeno), one)
+    g0, g1, cph, sph = materialize(
+        taylor_shift, (f.g0, f.g1, c2, amp, f.cph, f.sph, h, materialize(shift_trig, (h,), one)),
+        one)
+    close, w = materialize(lambda *a: _rest_test(k, *a), (g0, g1, f.vin, cph, sph, bounce), one)
+    hop = bounce & ~close
+    new = _Flight(g0=g0, g1=jnp.where(hop, g1 - f.vin - w, g1), cph=cph, sph=sph,
+                  ph=jnp.mod(f.ph + h, TWO_PI), s=f.s + h,
+                  rem=jnp.where(hop, 2.0 * w / k.eps_g, f.rem - h), vin=jnp.where(hop, w, f.vin),
+                  zeno=jnp.zeros_like(f.zeno), hits=f.hits + hop.astype(jnp.int32), done=found, park=close,
+                  iters=f.iters + 1)
+    return jax.tree_util.tree_map(lambda n, o: jnp.where(act, n, o), new, f)
+
+
+def _rest_test(k: _Consts, U0, g1, vin, cph, sph, bounce):
+    """At a deflector bounce (ball at height U0 = the gap, relative rate g1, arriving at
+    vin): does the ball come to rest (Zeno) before the plunger arrives? Returns (close,
+    w = α2·vin, the rebound speed). `_iterate` and `_flight_iterate` share it."""
+    w = k.a2 * vin
+    U1 = g1 - vin
+    hw = w * w / (2.0 * k.eps_g)
+    t_rest = jnp.where(k.a2 < 1.0, 2.0 * w / (k.eps_g * jnp.where(k.a2 < 1.0, 1.0 - k.a2, 1.0)),
+                       jnp.inf)
+    close = bounce & (U0 - hw >= 0) & (
+        (safe_step(U0 - hw, U1, k.c2[Leg.REST], k.A, cph, sph) >= t_rest) | (w <= 0))
+    return close, w
+
+
+def flight_legs(k: _Consts, c: _Carry, cap, n: int) -> _Carry:
+    """Run the flight lanes of ``c`` (FLIGHT legs, not done, below ``cap`` iterations) in
+    the lean loop for at most n iterations, then hand every lane back as a `_Carry`
+    (`_from_flight`). Lanes on other legs are untouched."""
+    fly = (c.kind == Leg.FLIGHT) & ~c.done
+    f = _Flight(c.g0, c.g1, c.cph, c.sph, c.ph, c.s, c.rem, c.vin, c.zeno, c.hits, ~fly,
+                jnp.zeros_like(fly), c.iters)
+
+    def cond(st):
+        i, f = st
+        return (i < n) & jnp.any(~f.done & ~f.park & (f.iters < cap))
+
+    f = lax.while_loop(cond, lambda st: (st[0] + 1, _flight_iterate(k, st[1], cap)), (0, f))[1]
+    return _from_flight(k, c, f, fly)
+
+
+def _from_flight(k: _Consts, c: _Carry, f: _Flight, fly) -> _Carry:
+    """The general machine's state after the flight loop: the explicit bounces' impulse
+    and energy summed in the order `_iterate` sums them, the plunger contacts marked found, and the parked lanes' bounce and Zeno rest
+    applied exactly as `_iterate` applies them (they go on in the REST leg)."""
+    nh = jnp.where(fly, f.hits - c.hits, 0)
+
+    def sums(st):
+        j, imp, eng, v = st
+        on = j < nh
+        imp = imp + jnp.where(on, (1.0 + k.a2) * v, 0.0)
+        eng = eng + jnp.where(on, 0.5 * (1.0 - k.a2 * k.a2) * v * v, 0.0)
+        return j + 1, imp, eng, jnp.where(on, k.a2 * v, v)
+
+    _, imp, eng, _ = lax.while_loop(lambda st: st[0] < jnp.max(nh, initial=0), sums,
+                                    (0, c.imp, c.eng, c.vin))
+    # parked lanes: the bounce that starts the rest (as `_iterate` with close)
+    park = f.park
+    w = k.a2 * f.vin
+    t_rest = jnp.where(k.a2 < 1.0, 2.0 * w / (k.eps_g * jnp.where(k.a2 < 1.0, 1.0 - k.a2, 1.0)),
+                       jnp.inf)
+    tail = jnp.where(k.a2 < 1.0, (1.0 + k.a2) * w / jnp.where(k.a2 < 1.0, 1.0 - k.a2, 1.0), 0.0)
+    imp = imp + jnp.where(park, (1.0 + k.a2) * f.vin, 0.0)
+    eng = eng + jnp.where(park, 0.5 * (1.0 - k.a2 * k.a2) * f.vin * f.vin, 0.0)
+    imp = imp + jnp.where(park, tail, 0.0)
+    eng = eng + jnp.where(park, 0.5 * w * w, 0.0)
+    found = fly & f.done
+    return c._replace(
+        kind=jnp.where(park, Leg.REST, c.kind).astype(jnp.int32),
+        g0=f.g0, g1=jnp.where(park, f.g1 - f.vin, f.g1), cph=f.cph, sph=f.sph, ph=f.ph, s=f.s,
+        rem=jnp.where(park, jnp.inf, f.rem), vin=jnp.where(park, w, f.vin),
+        zeno=jnp.where(park, jnp.where(w > 0, t_rest, 0.0), f.zeno),
+        rest_at=jnp.where(park & (w <= 0), f.s, c.rest_at),
+        hits=f.hits + park.astype(jnp.int32), imp=imp, eng=eng,
+        done=jnp.where(fly, found, c.done),
+        outcome=jnp.where(found, LegEnd.PLUNGER, c.outcome).astype(jnp.int32), iters=f.iters)
 
 
 def _finish(k: _Consts, z, c: _Carry, valid, carry, pinch):
@@ -835,9 +957,10 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "seque
     `_simultaneous_lanes` ("simultaneous"; ``rule`` is static). A squeezed ball starts
     from its own (v, q) and is resolved by the sequential sequence under both rules
     (it is the zero-gap limit of the binary impacts that led to it; see
-    docs/contact_rules.md), so those lanes (at most m per batch) are gathered and
-    resolved individually; a squeezed lane that does not fit, or whose sequence
-    neither separates nor reaches its geometric regime, is left unfinished (BUDGET).
+    docs/contact_rules.md), so those lanes are gathered, m per round, and resolved
+    individually (every one: a lane's outcome never depends on the rest of the batch);
+    a squeezed lane whose sequence neither separates nor reaches its geometric regime
+    is left unfinished (BUDGET).
     Every separation of the sequential sequence whose chatter is bounded by T_c
     (`pinch_chatter_bound`) is closed as a plastic landing (`_close_plastic`).
     """
@@ -848,7 +971,7 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "seque
     if rule == "sequential":
         if jnp.ndim(k.mu):  # a model per lane: the sequences of the lanes that pinch
             need = (c.outcome == LegEnd.PINCH) | (c.outcome == LegEnd.CARRY_PINCH)
-            unit = _lane_sequences(k, need, from_carry, max(1, -(-need.shape[0] // 8)))
+            unit = _lane_sequences(k, need, from_carry, _buffer(need.shape[0], 1 / 8))
         else:
             rest = pinch_outcome(k.mu, k.a1, k.a2, 0.0 * one, -one)
             carr = pinch_outcome(k.mu, k.a1, k.a2, -one, -one)
@@ -859,19 +982,25 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "seque
     else:
         cols = _simultaneous_lanes(k, c.ph, from_carry, lam)
 
-    def gather(cols: PinchOutcome) -> PinchOutcome:
-        idx = jnp.nonzero(squeeze, size=m, fill_value=0)[0]
-        real = squeeze[idx]
+    n = squeeze.shape[0]
+
+    def gather(state):  # one round: up to m squeezed lanes, each with its own sequence
+        cols, todo = state
+        idx = jnp.nonzero(todo, size=m, fill_value=0)[0]
+        dest = jnp.where(todo[idx], idx, n)  # padding slots write nowhere
         ks = _take(k, idx)
         sq = jax.vmap(lambda mu, a1, a2, v, q: pinch_outcome(mu, a1, a2, v, q, SQUEEZE_ITERS),
                       in_axes=tuple(0 if jnp.ndim(x) else None for x in (ks.mu, ks.a1, ks.a2))
                       + (0, 0))(ks.mu, ks.a1, ks.a2, vy0[idx], p0[idx])
-        got = jnp.zeros_like(squeeze).at[idx].set(real)
-        out = [full.at[idx].set(jnp.where(real, part, full[idx])) for full, part in zip(cols, sq)]
-        out[-1] = out[-1] & (~squeeze | got)
-        return PinchOutcome(*out)
+        cols = PinchOutcome(*(full.at[dest].set(part, mode="drop") for full, part in zip(cols, sq)))
+        return cols, todo.at[dest].set(False, mode="drop")
 
-    v_f, q_f, imp, eng, hits, sep, ok = lax.cond(jnp.any(squeeze), gather, lambda c: c, cols)
+    # a static number of rounds, each skipped once every squeezed lane is done: reverse
+    # mode differentiates this (the replay runs it too), a while loop it could not
+    rounds = -(-n // m)
+    v_f, q_f, imp, eng, hits, sep, ok = lax.fori_loop(
+        0, rounds, lambda _, st: lax.cond(jnp.any(st[1]), gather, lambda st: st, st),
+        (cols, squeeze))[0]
     # Zeno closure of the sequential sequence (both rules for a squeezed ball): a
     # separation whose chatter ends within T_c is a plastic landing.
     seq = squeeze if rule != "sequential" else jnp.ones_like(squeeze)
@@ -886,30 +1015,62 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "seque
 DEFAULT_RETRY = ((16, 1 / 8), (64, 1 / 64), (2048, 1 / 1024))
 
 
-def _retry(k: _Consts, c: _Carry, extra: int, m: int) -> _Carry:
-    """Give every unfinished lane up to ``extra`` more iterations, m lanes at a time.
+def _buffer(n: int, frac: float) -> int:
+    """Lanes per gathered round: ceil(frac · n), at least 2. (A buffer of one lane is a
+    size-1 axis, which XLA compiles away; the code it then generates can round
+    differently from the same lane's in a larger buffer, and a lane's result would depend
+    on how many others its batch sends to the same round.)"""
+    return max(2, math.ceil(frac * n))
 
-    The lanes are gathered into a buffer of m, so a batch whose slow lanes are few
-    (the usual case) pays one small round; a batch where many lanes are slow takes
-    as many rounds as it needs (each lane is tried once per tier).
-    """
-    n = c.done.shape[0]
+
+def _gathered(k: _Consts, c: _Carry, todo, m: int, fn, *lane_args) -> _Carry:
+    """``fn(constants, carry, *lane_args)`` applied to the lanes in ``todo``, gathered m at
+    a time into a buffer, so that a batch whose such lanes are few (the usual case) pays
+    one small round and one with many takes as many rounds as it needs; each lane once.
+    ``fn`` must leave lanes it has nothing to do for unchanged (done or capped lanes)."""
+    n = todo.shape[0]
+    if m >= n:
+        return fn(k, c, *lane_args)
 
     def body(state):
-        r, c, tried = state
-        pending = ~c.done & ~tried
-        idx = jnp.nonzero(pending, size=m, fill_value=0)[0]
-        real = pending[idx]  # fill_value repeats lane 0: write back only real entries
-        sub = run_legs(_take(k, idx), jax.tree_util.tree_map(lambda x: x[idx], c), extra)
-        c = jax.tree_util.tree_map(
-            lambda full, part: full.at[idx].set(jnp.where(real, part, full[idx])), c, sub)
-        return r + 1, c, tried.at[idx].set(tried[idx] | real)
+        c, todo = state
+        idx = jnp.nonzero(todo, size=m, fill_value=0)[0]
+        dest = jnp.where(todo[idx], idx, n)  # padding slots (lane 0 again) write nowhere
+        sub = fn(_take(k, idx), jax.tree_util.tree_map(lambda x: x[idx], c),
+                 *(a[idx] for a in lane_args))
+        c = jax.tree_util.tree_map(lambda full, part: full.at[dest].set(part, mode="drop"),
+                                   c, sub)
+        return c, todo.at[dest].set(False, mode="drop")
 
-    def cond(state):
-        r, c, tried = state
-        return (r < -(-n // m)) & jnp.any(~c.done & ~tried)
+    return lax.while_loop(lambda st: jnp.any(st[1]), body, (c, todo))[0]
 
-    return lax.while_loop(cond, body, (0, c, jnp.zeros(n, bool)))[1]
+
+def _retry(k: _Consts, c: _Carry, extra: int, m: int, cap=None) -> _Carry:
+    """Give every unfinished lane up to ``extra`` more iterations in the general machine,
+    m lanes at a time (`_gathered`; each lane is tried once per tier); with ``cap``,
+    instead up to ``cap`` iterations in all."""
+    def more(kk, cc):
+        return run_legs(kk, cc, extra, cc.iters + extra if cap is None else cap)
+
+    return _gathered(k, c, ~c.done, m, more)
+
+
+def legs(k: _Consts, c: _Carry, budget: int, retry: tuple) -> _Carry:
+    """The root finder's loops: every lane's flights in the lean loop up to ``budget``
+    iterations; the lanes on other legs (rest, carry, from the start or parked by the
+    flight loop) then get the rest of their budget in the general machine, gathered as
+    the retry tiers are, and every lane still unfinished the tiers' extra iterations.
+    The first tier and the in-budget general pass share one loop (their lanes' caps:
+    budget + extra), so that the map compiles the general machine once per tier."""
+    n = c.done.shape[0]
+    c = flight_legs(k, c, budget, budget)
+    if not retry:
+        return _retry(k, c, budget, _buffer(n, 1 / 8), cap=budget)
+    (extra, frac), *rest = retry
+    c = _retry(k, c, budget + extra, _buffer(n, frac), cap=budget + extra)
+    for extra, frac in rest:
+        c = _retry(k, c, extra, _buffer(n, frac))
+    return c
 
 
 @functools.partial(jax.jit, static_argnames=("budget", "retry"))
@@ -923,12 +1084,15 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 8,
             (the randomized gradient of `vibrojax.linear_response` uses this).
         z: array (..., 4) of (φ [rad], x [m], ẋ⁺ [m/s], ẏ⁺ [m/s]) just after a
             ball–plunger contact. float32 or float64; the result has the same dtype.
-        budget: certified root-finder iterations for every lane.
+        budget: certified root-finder iterations for every lane (flights and their
+            deflector bounces in a lean loop over the whole batch; the lanes that rest
+            on the deflector or ride the plunger spend the rest of theirs in the general
+            leg machine, gathered as the retry tiers are).
         retry: tiers ((iterations, fraction), ...): after the budget, every
             unfinished lane gets that many more iterations, gathered ceil(fraction · N)
-            lanes at a time (at least one) so that the others do not pay. The
-            fraction of the first tier also bounds the squeezed-ball pinches
-            resolved per batch. Lanes still unfinished return status BUDGET with
+            lanes at a time (at least two) so that the others do not pay. The
+            fraction of the first tier also sets how many squeezed-ball pinches are
+            resolved per round. Lanes still unfinished return status BUDGET with
             their input state.
 
     Returns:
@@ -939,8 +1103,11 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 8,
     contact can be skipped; the only inexactness is floating-point rounding in the
     bounds (relative size eps). Pure and jitted (the model is a pytree argument,
     so one compilation serves all parameter values of a shape and dtype); works
-    under jit, vmap and grad (prefer passing a batch: under an outer vmap every
-    lane pays the retry budgets).
+    under jit, vmap and grad. A ``jax.vmap`` over states with a shared model runs as
+    one batched call (a custom_vmap rule folds the mapped axis into the batch: the
+    same cost and the same results, bit for bit); a vmap over designs (model fields
+    mapped) is batched lane by lane, where every lane pays the retry budgets (pass a
+    model whose fields are arrays instead, one parameter set per state, to batch it).
     """
     return _impact_map(model, z, budget, retry)
 
@@ -979,7 +1146,7 @@ def _take(k: _Consts, idx) -> _Consts:
 
 
 def _squeeze_buffer(retry: tuple, n: int) -> int:
-    return max(1, math.ceil(retry[0][1] * n)) if retry else 1
+    return _buffer(n, retry[0][1] if retry else 0.0)
 
 
 def _output(model: FreeMassDrill, k: _Consts, zf, zd, c: _Carry, valid, carry, pinch, batch):
@@ -1021,9 +1188,7 @@ def _search(model: FreeMassDrill, z, budget: int, retry: tuple):
     zf, zd, k, batch = _flatten_input(model, z)
     c, valid, carry, squeeze, p0, zd = start_legs(k, zd)
     kind0 = c.kind
-    c = run_legs(k, c, budget)
-    for extra, frac in retry:
-        c = _retry(k, c, extra, max(1, math.ceil(frac * zf.shape[0])))
+    c = legs(k, c, budget, retry)
     m = _squeeze_buffer(retry, zf.shape[0])
     pinch, ok = _pinches(k, c, squeeze, zd[:, 3], p0, m, model.pinch_rule)
     c = c._replace(done=c.done & ok)
@@ -1110,17 +1275,24 @@ def _replay(model: FreeMassDrill, z, rec: _Record, retry: tuple):
     return _output(model, k, zf, zd, c, rec.valid, rec.carry, pinch, batch)
 
 
+def _model_axes(model_batched):
+    """vmap's in_axes for a model from custom_vmap's per-leaf batched flags."""
+    return jax.tree_util.tree_map(lambda b: 0 if b else None, model_batched)
+
+
 @functools.cache
 def _batched_search(budget: int, retry: tuple):
     """`_search` at this budget as a ``custom_vmap`` function of (model, z).
 
-    Under ``jax.vmap`` the step runs once on the whole batch instead of lane by lane:
-    the mapped axis is folded into the states (a model mapped along with them becomes a
-    model per lane, `_lane_model`), so a vmap over single states costs what one batched
-    call costs, and each lane's retries stay in the gathered tiers instead of every lane
-    paying the largest budget. Nested vmaps fold one axis at a time (the rule calls the
-    function again). Never differentiated itself: the custom JVP of `_impact_map` only
-    uses its primal outputs.
+    Under a ``jax.vmap`` over states (the model shared) the step runs once on the whole
+    batch instead of lane by lane: the mapped axis is folded into the states, so a vmap
+    over single states costs what one batched call costs, and each lane's retries stay in
+    the gathered tiers instead of every lane paying the largest budget. Nested vmaps fold
+    one axis at a time (the rule calls the function again). A vmap over designs (a model
+    field mapped) is batched as vmap batches any function (per-lane models in one batch
+    would be faster but make a design's rounding depend on the rest of the batch).
+    Never differentiated itself: the custom JVP of `_impact_map` only uses its primal
+    outputs.
     """
 
     @jax.custom_batching.custom_vmap
@@ -1130,6 +1302,15 @@ def _batched_search(budget: int, retry: tuple):
     @search.def_vmap
     def _fold(axis_size, in_batched, model, z):
         model_batched, z_batched = in_batched
+        if any(jax.tree_util.tree_leaves(model_batched)):
+            # designs mapped: lane by lane as vmap batches any function, so that a design's
+            # result never depends on the other designs in the call (a sweep split over
+            # processes gives the one-process result; per-lane models in one batch would
+            # share the retry and pinch buffers, whose sizes follow the whole batch)
+            out = jax.vmap(lambda m, x: _search(m, x, budget, retry),
+                           in_axes=(_model_axes(model_batched), 0 if z_batched else None)
+                           )(model, z)
+            return out, jax.tree_util.tree_map(lambda _: True, out)
         if not z_batched:
             z = jnp.broadcast_to(z, (axis_size,) + jnp.shape(z))
         lead = jnp.ndim(z) - 1  # batch axes of the states, the mapped one first

@@ -625,7 +625,7 @@ def _iterate(k: _Consts, c: _Carry, cap=None) -> _Carry:
                        jnp.inf)
     hits = c.hits + bounce.astype(jnp.int32)
     imp = imp + jnp.where(bounce, (1.0 + k.a2) * vin, 0.0)
-    eng = c.eng + jnp.where(bounce, 0.5 * (1.0 - k.a2 * k.a2) * vin * vin, 0.0)
+    eng = c.eng + jnp.where(bounce, _bounce_energy(k, vin), 0.0)
     tail = jnp.where(k.a2 < 1.0, (1.0 + k.a2) * w / jnp.where(k.a2 < 1.0, 1.0 - k.a2, 1.0), 0.0)
     imp = imp + jnp.where(close, tail, 0.0)
     eng = eng + jnp.where(close, 0.5 * w * w, 0.0)
@@ -718,6 +718,12 @@ def _flight_iterate(k: _Consts, f: _Flight, cap) -> _Flight:
     return jax.tree_util.tree_map(lambda n, o: jnp.where(act, n, o), new, f)
 
 
+def _bounce_energy(k: _Consts, vin):
+    """Kinetic energy (per unit ball mass) lost at a deflector impact at speed vin (Eq. 16:
+    the ball leaves at α2·vin)."""
+    return 0.5 * (1.0 - k.a2 * k.a2) * vin * vin
+
+
 def _rest_test(k: _Consts, U0, g1, vin, cph, sph, bounce):
     """At a deflector bounce (ball at height U0 = the gap, relative rate g1, arriving at
     vin): does the ball come to rest (Zeno) before the plunger arrives? Returns (close,
@@ -758,7 +764,7 @@ def _from_flight(k: _Consts, c: _Carry, f: _Flight, fly) -> _Carry:
         j, imp, eng, v = st
         on = j < nh
         imp = imp + jnp.where(on, (1.0 + k.a2) * v, 0.0)
-        eng = eng + jnp.where(on, 0.5 * (1.0 - k.a2 * k.a2) * v * v, 0.0)
+        eng = eng + jnp.where(on, _bounce_energy(k, v), 0.0)
         return j + 1, imp, eng, jnp.where(on, k.a2 * v, v)
 
     _, imp, eng, _ = lax.while_loop(lambda st: st[0] < jnp.max(nh, initial=0), sums,
@@ -770,7 +776,7 @@ def _from_flight(k: _Consts, c: _Carry, f: _Flight, fly) -> _Carry:
                        jnp.inf)
     tail = jnp.where(k.a2 < 1.0, (1.0 + k.a2) * w / jnp.where(k.a2 < 1.0, 1.0 - k.a2, 1.0), 0.0)
     imp = imp + jnp.where(park, (1.0 + k.a2) * f.vin, 0.0)
-    eng = eng + jnp.where(park, 0.5 * (1.0 - k.a2 * k.a2) * f.vin * f.vin, 0.0)
+    eng = eng + jnp.where(park, _bounce_energy(k, f.vin), 0.0)
     imp = imp + jnp.where(park, tail, 0.0)
     eng = eng + jnp.where(park, 0.5 * w * w, 0.0)
     found = fly & f.done

@@ -756,8 +756,9 @@ def flight_legs(k: _Consts, c: _Carry, cap, n: int) -> _Carry:
 
 def _from_flight(k: _Consts, c: _Carry, f: _Flight, fly) -> _Carry:
     """The general machine's state after the flight loop: the explicit bounces' impulse
-    and energy summed in the order `_iterate` sums them, the plunger contacts marked found, and the parked lanes' bounce and Zeno rest
-    applied exactly as `_iterate` applies them (they go on in the REST leg)."""
+    and energy summed in the order `_iterate` sums them, the plunger contacts marked
+    found, and the parked lanes' bounce and Zeno rest applied exactly as `_iterate`
+    applies them (they go on in the REST leg)."""
     nh = jnp.where(fly, f.hits - c.hits, 0)
 
     def sums(st):

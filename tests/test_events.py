@@ -100,10 +100,10 @@ def test_pi_over_two_parts():
 
     from vibrojax.events import _PIO2_PARTS
 
-    mpmath.mp.prec = 300
     for size, (p1, p2, p3), qbits, tol in ((8, _PIO2_PARTS[8], 20, 2.0**-120),
                                            (4, _PIO2_PARTS[4], 12, 2.0**-45)):
-        assert abs(mpmath.mpf(p1) + p2 + p3 - mpmath.pi / 2) < tol, size
+        with mpmath.workprec(300):  # (never the global precision: the reference map uses it)
+            assert abs(mpmath.mpf(p1) + p2 + p3 - mpmath.pi / 2) < tol, size
         for p in (p1, p2):  # at most 53 − 20 (float64), 24 − 12 (float32) significant bits
             mant = abs(float(p))
             while mant != int(mant):
@@ -127,10 +127,10 @@ def test_trig_against_mpmath(dtype, ulps):
     if dtype == jnp.float32:
         x = x[np.abs(x) < 6e3]
     got = [np.asarray(v, np.float64) for v in trig(jnp.asarray(x))]
-    mpmath.mp.prec = 120
-    exact = np.array([[float(f(mpmath.mpf(float(v)))) for f in
-                       (mpmath.sin, mpmath.cos, lambda t: 2 * mpmath.sin(t / 2) ** 2)]
-                      for v in x])
+    with mpmath.workprec(120):
+        exact = np.array([[float(f(mpmath.mpf(float(v)))) for f in
+                           (mpmath.sin, mpmath.cos, lambda t: 2 * mpmath.sin(t / 2) ** 2)]
+                          for v in x])
     eps = float(jnp.finfo(dtype).eps)
     tiny = float(jnp.finfo(dtype).tiny)
     for j, name in enumerate(("sin", "cos", "1 - cos")):
@@ -142,6 +142,8 @@ def test_trig_against_mpmath(dtype, ulps):
 
     h = np.geomspace(1e-8, 3.0, 200).astype(dtype)
     smx = np.asarray(shift_trig(jnp.asarray(h))[2], np.float64)
-    ref = np.array([float(mpmath.sin(mpmath.mpf(float(v))) - mpmath.mpf(float(v))) for v in h])
+    with mpmath.workprec(120):
+        ref = np.array([float(mpmath.sin(mpmath.mpf(float(v))) - mpmath.mpf(float(v)))
+                        for v in h])
     scale = np.where(h < 0.25, np.abs(ref), h)
     assert np.max(np.abs(smx - ref) / scale) <= 8 * eps

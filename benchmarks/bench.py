@@ -45,8 +45,10 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
-from vibrojax import Map, maps
+from vibrojax import Map, distributed, maps
 from vibrojax.drill_analysis import attractor_region_states, box_map
 from vibrojax.internal import flight_legs, legs, map_constants, run_legs, start_legs
 from vibrojax.models.free_mass import DEFAULT_RETRY, FreeMassDrill, Status, impact_map
@@ -149,9 +151,19 @@ def bench_speed(n: int = 2**20, repeats: int = 3) -> list[dict]:
     else:
         print("(numba not installed: no scalar baseline; pip install numba)")
     one = lambda z: impact_map(model, z)
-    for name, fn, z in (("impact_map, batch, float64", jax.jit(one), z64),
-                        ("jax.vmap(impact_map), float64", jax.jit(jax.vmap(one)), z64),
-                        ("impact_map, batch, float32", jax.jit(one), z64.astype(jnp.float32))):
+    runs = [("impact_map, batch, float64", jax.jit(one), z64),
+            ("jax.vmap(impact_map), float64", jax.jit(jax.vmap(one)), z64),
+            ("impact_map, batch, float32", jax.jit(one), z64.astype(jnp.float32))]
+    devices = jax.local_devices()
+    if len(devices) > 1:  # one device per core (use_cores): each maps its rows in chunks
+        mesh = Mesh(np.array(devices), ("d",))
+        rows_ = NamedSharding(mesh, P("d"))
+        sharded = jax.jit(jax.shard_map(one, mesh=mesh, in_specs=P("d"), out_specs=P("d"),
+                                        check_vma=False))
+        for dt in (jnp.float64, jnp.float32):
+            runs.append((f"impact_map, batch, {jnp.dtype(dt).name}, {len(devices)} CPU devices "
+                         "(shard_map)", sharded, jax.device_put(z64.astype(dt), rows_)))
+    for name, fn, z in runs:
         row(name, _time(fn, z, repeats=repeats), *fn(z))
     base = rows[0]["maps_per_s"] if scalar_baseline.available() else None
     b64 = next(r for r in rows if r["implementation"].endswith("batch, float64"))["maps_per_s"]
@@ -281,8 +293,13 @@ def main(argv=None):
                     help="only the gradient cost of linear_response on the drill")
     ap.add_argument("--response-depths", default="12,14",
                     help="covering depths of --response [12,14]")
+    ap.add_argument("--cpu-devices", type=int, default=None,
+                    help="JAX CPU devices in this process (vibrojax.distributed.use_cores; "
+                         "default: one per core). The speed table times the map on one "
+                         "device and sharded over all of them")
     ap.add_argument("--mp-worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    distributed.use_cores(args.cpu_devices)  # before JAX runs anything
     if args.mp_worker:
         _mp_worker(args.mp_worker)
         return

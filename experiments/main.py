@@ -23,6 +23,9 @@ def main(argv=None):
     ap.add_argument("--depth", type=int, default=None, help="subdivision depth of the attractor")
     ap.add_argument("--skip-attractor", action="store_true")
     args, rest = ap.parse_known_args(argv)
+    from vibrojax import distributed
+
+    distributed.use_cores()  # one JAX CPU device per core: the engine shards over them
     time_series.main([])
     if args.skip_attractor:
         return

@@ -42,9 +42,23 @@ SCRIPT = textwrap.dedent(
     bb = relative_attractor(hb, grid, 11, pts, progress=False, chunk=chunk)
     U = transition_matrix(hb, bb, pts, progress=False, chunk=chunk)
     u = U.counts.tocoo()
+
+    # the drill's impact map (batched, loops that start from constants: the shard_map
+    # must not ask for them to be marked as varying), calls of 16384 test points: 8192 per
+    # device on two, chunks of CHUNK lanes on either
+    from vibrojax import BoxSet, FreeMassDrill
+    from vibrojax.drill_analysis import box_map as drill_map
+    from vibrojax.models.free_mass import CHUNK
+    assert CHUNK < 8192
+    dgrid = BoxGrid([0.0, 0.0, -0.4, -3.5], [2 * np.pi, 5e-3, 0.4, 1.5],
+                    periodic=[True, False, False, False])
+    D = transition_matrix(drill_map(FreeMassDrill()), BoxSet.full(dgrid, 9),
+                          MonteCarlo(32, seed=2), progress=False, chunk=16384)
+    d = D.counts.tocoo()
     np.savez(sys.argv[1], keys=boxes.keys, row=c.row, col=c.col, data=c.data,
              bkeys=bb.keys, brow=u.row, bcol=u.col, bdata=u.data, bn=U.n_points,
-             bx2=U.observables["x2"])
+             bx2=U.observables["x2"], drow=d.row, dcol=d.col, ddata=d.data, dn=D.n_points,
+             dimpulse=D.observables["deflector_impulse"])
     """
 )
 
@@ -71,6 +85,8 @@ def test_one_and_two_devices_agree(tmp_path):
     two = run(tmp_path, 2)
     assert one["keys"].size > 100 and one["data"].sum() > 0.95 * 20 * one["keys"].size
     assert one["bkeys"].size > 100
+    # the drill's matrix: most test points admissible and mapped into the domain
+    assert one["ddata"].sum() > 0.5 * 32 * 2**9 and np.isfinite(one["dimpulse"]).sum() > 100
     # x2 is the mean of x^2 over a box's admissible test points (y > -0.3): NaN where the
     # box has none (y <= -0.3; -0.3 is a box edge), else between min and max of x^2 there
     w = HENON_GRID.width(11)

@@ -396,6 +396,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from vibrojax import distributed
 
+    # one JAX CPU device per core, so that the engine keeps every core busy with chunks
+    # of the map (nothing when JAX is already running, as under the tests)
+    distributed.use_cores()
     # under `python -m vibrojax.launch -n N -- python -m vibrojax ...` (or a cluster's
     # scheduler) the processes join; each computes the whole result, process 0 writes it
     distributed.initialize()

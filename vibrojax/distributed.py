@@ -37,6 +37,7 @@ import numpy as np
 __all__ = [
     "CLUSTER_ENV",
     "COORDINATOR_ENV",
+    "CPU_DEVICES_ENV",
     "NUM_PROCESSES_ENV",
     "PROCESS_ID_ENV",
     "block",
@@ -50,6 +51,7 @@ __all__ = [
     "share",
     "split_map",
     "sync",
+    "use_cores",
 ]
 
 #: Environment variables that name the processes of a run (set by ``vibrojax.launch``).
@@ -107,6 +109,43 @@ def initialize(*, cluster: bool = False, timeout: int = DEFAULT_TIMEOUT) -> bool
             f"{timeout} s: {e}"
         ) from e
     return jax.process_count() > 1
+
+
+#: Environment variable that overrides `use_cores`'s default number of CPU devices.
+CPU_DEVICES_ENV = "VIBROJAX_CPU_DEVICES"
+
+
+def use_cores(n: int | None = None) -> int | None:
+    """Give this process ``n`` JAX CPU devices (default: ``VIBROJAX_CPU_DEVICES``, else
+    the cores it may run on, divided among the processes of a multi-process run), so
+    that the engine, which shards every chunk of test points over the local devices,
+    keeps one chunk of the impact map per core. Returns ``n``, or None when it came too
+    late (below).
+
+    XLA spreads one large computation over the cores itself, but a computation on a cache-
+    sized chunk (the impact map runs in chunks, `vibrojax.models.free_mass.CHUNK`) runs
+    on about one; one device per core is what keeps them all busy (benchmarks/bench.py:
+    the drill's map ~2.3x on two cores). Computations not sharded run on the first
+    device as before.
+
+    Must come before JAX runs anything (it sets ``jax_num_cpu_devices``; it does not start
+    the backend itself, so `initialize` may follow); once the backend is up it changes
+    nothing. Other backends (GPU) are not touched.
+    """
+    if n is None:
+        if CPU_DEVICES_ENV in os.environ:
+            n = _env_int(CPU_DEVICES_ENV)
+        else:
+            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+            procs = _env_int(NUM_PROCESSES_ENV) if NUM_PROCESSES_ENV in os.environ else 1
+            n = max(1, (cores or 1) // max(1, procs))
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"use_cores: n must be a positive integer, got {n!r}")
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # the backend is already initialised
+        return None
+    return n
 
 
 def _wait_for_coordinator(address: str, timeout: float) -> None:

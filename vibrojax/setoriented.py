@@ -773,8 +773,12 @@ def _compiled(f: Map, grid: BoxGrid, points: PointStrategy, mesh: Mesh) -> Calla
         kernel = partial(_image_keys, f, grid, points)
         if mesh.size > 1:
             row, rep = PartitionSpec("boxes"), PartitionSpec()
+            # check_vma=False: a map's loops start from constants (counters, zeros) that
+            # the check would want marked as varying over the mesh, one by one; the rows
+            # are independent, so nothing here needs the replication check
             kernel = jax.shard_map(
-                kernel, mesh=mesh, in_specs=(row, row, rep, rep, rep, rep), out_specs=(row, row)
+                kernel, mesh=mesh, in_specs=(row, row, rep, rep, rep, rep), out_specs=(row, row),
+                check_vma=False,
             )
         _KERNELS[key] = (f, jax.jit(kernel))
         if len(_KERNELS) > _KERNELS_MAX:

@@ -730,7 +730,8 @@ def pipeline_throughput(
     fn = boxmap.f.fn
     if boxmap.batched and boxmap.n_devices > 1:
         row = PartitionSpec("points")
-        fv = jax.jit(jax.shard_map(fn, mesh=sharding.mesh, in_specs=row, out_specs=row))
+        fv = jax.jit(jax.shard_map(fn, mesh=sharding.mesh, in_specs=row, out_specs=row,
+                                   check_vma=False))  # as the engine's kernel (setoriented)
     else:
         fv = jax.jit(fn if boxmap.batched else jax.vmap(fn))
 

@@ -1119,12 +1119,18 @@ def impact_map(model: FreeMassDrill, z, *, budget: int = 8,
     return _impact_map(model, z, budget, retry)
 
 
-def _flatten_input(model: FreeMassDrill, z):
+def _states(z):
+    """``z`` as a float array of states (..., 4), or a clear error."""
     z = jnp.asarray(z)
     if z.shape[-1:] != (4,):
         raise ValueError(f"impact_map: z must have shape (..., 4), got {z.shape}")
     if not jnp.issubdtype(z.dtype, jnp.floating):
         z = z.astype(jnp.result_type(float))
+    return z
+
+
+def _flatten_input(model: FreeMassDrill, z):
+    z = _states(z)
     dt = z.dtype
     zf = z.reshape(-1, 4)
     # Rescale to dimensionless (φ, X, Vx, Vy).
@@ -1189,9 +1195,49 @@ class _Record(NamedTuple):
     done: jax.Array  #: the step finished (else BUDGET/INVALID: input returned)
 
 
+#: Lanes per chunk of a batch: a batch of more lanes runs in chunks of this many, one
+#: after the other. A chunk's loop state (17 arrays of 4096 lanes, ~0.6 MB in float64)
+#: stays in a core's cache across its iterations, and each chunk stops once its own lanes
+#: are done; over the whole batch at once every iteration streams the state through memory
+#: and runs until the slowest lane of the batch is done. (On one device XLA spreads a
+#: large batch's work over the cores and a chunk's over about one: the two come out even;
+#: with one JAX device per core, `vibrojax.distributed.use_cores`, the chunked map runs ~2.3x
+#: as fast on two cores, benchmarks/bench.py.) A multiple of the vector width, so that no
+#: lane is computed in a vector loop's scalar remainder.
+CHUNK = 4096
+
+
 def _search(model: FreeMassDrill, z, budget: int, retry: tuple):
-    """The certified root finder: (z_next, info, record)."""
+    """The certified root finder: (z_next, info, record); a batch of more than `CHUNK`
+    lanes in chunks of `CHUNK` (the last padded with copies of the first lane)."""
+    z = _states(z)
     model = _lane_model(model, z)
+    batch = z.shape[:-1]
+    zf = z.reshape(-1, 4)
+    n = zf.shape[0]
+    if n <= CHUNK:
+        zn, info, rec = _search_flat(model, zf, budget, retry)
+    else:
+        pad = -n % CHUNK
+
+        def chunks(x):
+            x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) if pad else x
+            return x.reshape((-1, CHUNK) + x.shape[1:])
+
+        lanes = [f for f in _FLOAT_FIELDS if jnp.ndim(getattr(model, f)) > 0]  # per-lane model
+
+        def one(args):
+            fields, zc = args
+            m = eqx.tree_at(lambda m: [getattr(m, f) for f in lanes], model, fields) if lanes else model
+            return _search_flat(m, zc, budget, retry)
+
+        out = lax.map(one, ([chunks(getattr(model, f)) for f in lanes], chunks(zf)))
+        zn, info, rec = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:])[:n], out)
+    return zn.reshape(batch + (4,)), ImpactInfo(*(x.reshape(batch) for x in info)), rec
+
+
+def _search_flat(model: FreeMassDrill, z, budget: int, retry: tuple):
+    """`_search` on one flat batch (n, 4), the model's per-lane fields of shape (n,)."""
     zf, zd, k, batch = _flatten_input(model, z)
     c, valid, carry, squeeze, p0, zd = start_legs(k, zd)
     kind0 = c.kind

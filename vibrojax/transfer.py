@@ -222,20 +222,32 @@ def transition_matrix(
     n_points = np.full(n, boxmap.k, dtype=np.int64)
     stats = np.zeros((n, len(boxmap.observables) + 1))
     mine = distributed.share(n)  # this process's rows (all of them in a one-process run)
+    def add(start, m, counted, st):  # one chunk's rows, on the host
+        if boxmap.observables:
+            stats[start : start + m] = np.asarray(st)[:m]
+        s, c, outside = (np.asarray(a)[:m] for a in counted)
+        keep = c > 0
+        r, _ = np.nonzero(keep)
+        rows.append(start + r)
+        cols.append(s[keep].astype(np.int64))
+        vals.append(c[keep].astype(np.int64))
+        inside = boxmap.k - outside
+        n_points[start : start + m] = np.where(inside > 0, inside, boxmap.k)
+        bar.update(m)
+
     with tqdm(total=mine.stop - mine.start, desc="transition matrix", unit="box",
               disable=not progress) as bar:
+        # a chunk's counts are read one chunk late: while the host assembles them, the
+        # devices map the next chunk and count the current one (reading them at once
+        # would leave the devices idle during the host's part)
+        late = None
         for start, m, tk, st in boxmap.image_chunks(boxes):
-            if boxmap.observables:
-                stats[start : start + m] = np.asarray(st)[:m]
-            s, c, outside = (np.asarray(a)[:m] for a in _row_counts(table, tk))
-            keep = c > 0
-            r, _ = np.nonzero(keep)
-            rows.append(start + r)
-            cols.append(s[keep].astype(np.int64))
-            vals.append(c[keep].astype(np.int64))
-            inside = boxmap.k - outside
-            n_points[start : start + m] = np.where(inside > 0, inside, boxmap.k)
-            bar.update(m)
+            now = (start, m, _row_counts(table, tk), st)
+            if late is not None:
+                add(*late)
+            late = now
+        if late is not None:
+            add(*late)
     # every process ends with all rows: triplets and per-box rows gathered in process order
     rows, cols, vals = (distributed.gather_concat(np.concatenate(a)) for a in (rows, cols, vals))
     n_points = distributed.gather_concat(n_points[mine])

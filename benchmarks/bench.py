@@ -4,9 +4,11 @@ speed against accuracy of the impact map.
 First the speed table (``--speed-only`` alone), one run on the same 2²⁰ states for every
 row: the hand-written compiled scalar loop (benchmarks/scalar_baseline.py, numba, both
 cores; left out without numba), ``impact_map`` on the batch in float64, ``jax.vmap`` of it
-over single states, the batch in float32, each with its ratios and accuracy; then the
-transition-matrix pipeline against the bare map on its own test points
-(results/bench/speed.{md,json}).
+over single states, the batch in float32, each on one JAX device, then the batch in
+float64 and float32 sharded over all the process's CPU devices (one per core by default:
+``--cpu-devices``, `vibrojax.distributed.use_cores`), each with its ratios and accuracy;
+then the transition-matrix pipeline (on all devices, as the engine runs) against the bare
+map on its own test points (results/bench/speed.{md,json}).
 
 For float64 and float32 and a few iteration budgets, maps a batch of about a
 million states spread over the region the attractor occupies, and measures maps
@@ -122,9 +124,11 @@ def bench_speed(n: int = 2**20, repeats: int = 3) -> list[dict]:
     """One run, the same ``n`` states for every row (the attractor's region, float64): the
     compiled scalar loop (benchmarks/scalar_baseline.py: numba, both cores, early exit per
     lane; left out when numba is not installed), ``impact_map`` on the batch in float64,
-    ``jax.vmap`` of it over single states, the batch in float32, each with its accuracy
-    against the float64 reference at budget 48 with deep retry tiers; then the whole
-    transition-matrix pipeline against the bare map on its own test points."""
+    ``jax.vmap`` of it over single states, the batch in float32 (one device each), and
+    with several local devices the batch in both dtypes under a ``shard_map`` over them,
+    each with its accuracy against the float64 reference at budget 48 with deep retry
+    tiers; then the whole transition-matrix pipeline against the bare map on its own test
+    points."""
     import types
 
     import scalar_baseline
@@ -161,8 +165,8 @@ def bench_speed(n: int = 2**20, repeats: int = 3) -> list[dict]:
         sharded = jax.jit(jax.shard_map(one, mesh=mesh, in_specs=P("d"), out_specs=P("d"),
                                         check_vma=False))
         for dt in (jnp.float64, jnp.float32):
-            runs.append((f"impact_map, batch, {jnp.dtype(dt).name}, {len(devices)} CPU devices "
-                         "(shard_map)", sharded, jax.device_put(z64.astype(dt), rows_)))
+            name = f"impact_map, batch, {jnp.dtype(dt).name}, {len(devices)} CPU devices (shard_map)"
+            runs.append((name, sharded, jax.device_put(z64.astype(dt), rows_)))
     for name, fn, z in runs:
         row(name, _time(fn, z, repeats=repeats), *fn(z))
     base = rows[0]["maps_per_s"] if scalar_baseline.available() else None
@@ -305,7 +309,8 @@ def main(argv=None):
         return
     os.makedirs(args.out, exist_ok=True)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, " \
-              f"jax {jax.__version__} on {jax.devices()[0].platform}"
+              f"jax {jax.__version__} on {jax.devices()[0].platform} " \
+              f"({len(jax.local_devices())} devices)"
     if args.engine:
         _engine(args, machine)
         return

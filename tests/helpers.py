@@ -3,12 +3,14 @@ each defined once) and the comparison of the fast map with the mpmath reference.
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import reference as R
 
 import vibrojax as vj
 from vibrojax import Status
+from vibrojax.sweep import initial_states
 
 # ------------------------------------------------------------------------- problem zoo
 
@@ -133,3 +135,16 @@ def png_size(path):
         head = fh.read(24)
     assert head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR", f"{path}: not a PNG"
     return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+def orbit_states(model, n, steps, keep=20, seed=0):
+    """The last ``keep`` states of ``n`` orbits of ``steps`` impacts (at mu = 200 the ball
+    has come to rest by 1500: pinches and landings)."""
+    f = jax.jit(vj.impact_map)
+    z = jnp.asarray(initial_states(model, n, seed=seed))
+    out = []
+    for i in range(steps):
+        z, _ = f(model, z)
+        if i >= steps - keep:
+            out.append(np.asarray(z))
+    return np.concatenate(out)

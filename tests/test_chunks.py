@@ -9,20 +9,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import orbit_states
 
 import vibrojax as vj
 from vibrojax import distributed
 from vibrojax.drill_analysis import attractor_region_states
 from vibrojax.models.free_mass import CHUNK
 
-from test_lane_models import _orbit_states
-
 
 def _population(model, n):
     """Attractor-region flights, and states of long orbits (rests, carries, pinches,
     landings) spread through the batch."""
     z = np.array(attractor_region_states(n, seed=3, model=model))
-    rare = _orbit_states(model, 16, 1500, keep=8)
+    rare = orbit_states(model, 16, 1500, keep=8)
     idx = np.random.default_rng(0).choice(n, rare.shape[0], replace=False)
     z[idx] = rare
     return z

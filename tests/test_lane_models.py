@@ -12,28 +12,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import orbit_states
 
 import vibrojax as vj
 from vibrojax.measures import MODEL_FIELDS
-from vibrojax.sweep import initial_states
 
 
 @functools.cache
 def _states(mu: float) -> np.ndarray:
-    return _orbit_states(vj.FreeMassDrill(mass_ratio=mu), 64, 1500)
-
-
-def _orbit_states(model, n, steps, keep=20, seed=0):
-    """The last ``keep`` states of ``n`` orbits of ``steps`` impacts (at mu = 200 the ball
-    has come to rest by 1500: pinches and landings)."""
-    f = jax.jit(vj.impact_map)
-    z = jnp.asarray(initial_states(model, n, seed=seed))
-    out = []
-    for i in range(steps):
-        z, _ = f(model, z)
-        if i >= steps - keep:
-            out.append(np.asarray(z))
-    return np.concatenate(out)
+    return orbit_states(vj.FreeMassDrill(mass_ratio=mu), 64, 1500)
 
 
 def _lanes(model, values):

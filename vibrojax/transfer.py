@@ -33,7 +33,6 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 from tqdm.auto import tqdm
@@ -163,25 +162,26 @@ class TransferOperator:
 
 
 @jax.jit
-def _row_counts(table: jax.Array, tk: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Per box row of image keys ``tk`` ``(B, k)``: sorted target positions in ``table``
-    (``table.size`` for escaped points), at the first slot of each run of equal targets
-    the run length (0 elsewhere), and the number of test points outside the state space
-    (key ``INADMISSIBLE``; their slots hold ``table.size`` and count 0)."""
-    outside = jnp.sum(tk == INADMISSIBLE, axis=1)
-    s, c = _runs(table, tk)
-    return s, jnp.where(s < table.size, c, 0), outside
-
-
-def _runs(table: jax.Array, tk: jax.Array) -> tuple[jax.Array, jax.Array]:
+def _targets(table: jax.Array, tk: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Per test point of the image keys ``tk`` ``(B, k)``: its target's position in
+    ``table`` (``table.size`` for escaped points and for points outside the state space,
+    key ``INADMISSIBLE``), and per box the number of the latter."""
     pos, found = lookup(table, tk)
-    s = jnp.sort(jnp.where(found, pos, table.size), axis=1)
-    k = s.shape[1]
-    first = jnp.concatenate([jnp.ones_like(s[:, :1], bool), s[:, 1:] != s[:, :-1]], axis=1)
-    slot = jnp.arange(k)
-    next_first = lax.cummin(jnp.where(first, slot, k), axis=1, reverse=True)
-    run_end = jnp.concatenate([next_first[:, 1:], jnp.full_like(s[:, :1], k)], axis=1)
-    return s, jnp.where(first, run_end - slot, 0)
+    return jnp.where(found, pos, table.size), jnp.sum(tk == INADMISSIBLE, axis=1)
+
+
+def _row_triplets(pos: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(row, target, count) of the distinct targets ``< size`` in each row of ``pos``
+    ``(m, k)``: a sort per row and run lengths, on the host (numpy sorts such rows several
+    times faster than XLA's CPU sort, and the host does it while the devices map the next
+    chunk)."""
+    m = pos.shape[0]
+    code = (np.sort(pos, axis=1) + np.arange(m)[:, None] * (size + 1)).ravel()  # ascending
+    first = np.flatnonzero(np.concatenate([[True], code[1:] != code[:-1]]))
+    count = np.diff(np.append(first, code.size))
+    row, target = np.divmod(code[first], size + 1)
+    keep = target < size
+    return row[keep], target[keep], count[keep]
 
 
 def transition_matrix(
@@ -222,15 +222,14 @@ def transition_matrix(
     n_points = np.full(n, boxmap.k, dtype=np.int64)
     stats = np.zeros((n, len(boxmap.observables) + 1))
     mine = distributed.share(n)  # this process's rows (all of them in a one-process run)
-    def add(start, m, counted, st):  # one chunk's rows, on the host
+    def add(start, m, targets, st):  # one chunk's rows, on the host
         if boxmap.observables:
             stats[start : start + m] = np.asarray(st)[:m]
-        s, c, outside = (np.asarray(a)[:m] for a in counted)
-        keep = c > 0
-        r, _ = np.nonzero(keep)
+        pos, outside = (np.asarray(a)[:m] for a in targets)
+        r, t, c = _row_triplets(pos.astype(np.int64), int(table.size))
         rows.append(start + r)
-        cols.append(s[keep].astype(np.int64))
-        vals.append(c[keep].astype(np.int64))
+        cols.append(t)
+        vals.append(c)
         inside = boxmap.k - outside
         n_points[start : start + m] = np.where(inside > 0, inside, boxmap.k)
         bar.update(m)
@@ -242,7 +241,7 @@ def transition_matrix(
         # would leave the devices idle during the host's part)
         late = None
         for start, m, tk, st in boxmap.image_chunks(boxes):
-            now = (start, m, _row_counts(table, tk), st)
+            now = (start, m, _targets(table, tk), st)
             if late is not None:
                 add(*late)
             late = now

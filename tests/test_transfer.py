@@ -283,3 +283,22 @@ def test_observables_survive_save_and_load(tmp_path):
 
 def test_pipeline_throughput_of_a_batched_map():
     _check_throughput(vj.Map(logistic, batched=True), batched=True)
+
+
+def test_row_triplets_count_each_rows_targets():
+    """The host-side counting of transition_matrix against a per-row Counter: targets in
+    [0, size) counted, the escape code (size) and only it dropped, rows in order."""
+    from collections import Counter
+
+    from vibrojax.transfer import _row_triplets
+
+    rng = np.random.default_rng(3)
+    size = 37
+    pos = rng.integers(0, size + 1, (50, 64))  # size: escaped
+    pos[7] = size  # a row that escapes entirely
+    pos[8] = 5  # a row with one target
+    r, t, c = _row_triplets(pos, size)
+    want = sorted((i, int(v), n) for i in range(pos.shape[0])
+                  for v, n in Counter(pos[i].tolist()).items() if v < size)
+    assert sorted(zip(r.tolist(), t.tolist(), c.tolist())) == want
+    assert np.all(np.diff(r) >= 0) and 7 not in r and (c[r == 8] == 64).all()

@@ -194,9 +194,9 @@ def transition_matrix(
 ) -> TransferOperator:
     """Ulam transition counts of ``f`` on ``boxes`` from ``points`` test points per box.
 
-    Test points stream through the device in chunks (see :class:`BoxMap`); per box the
-    image keys are located in the collection and run-length counted on the device, and
-    the (source, target, count) triples are assembled into a CSR matrix on the host.
+    Test points stream through the device in chunks (see :class:`BoxMap`); the image
+    keys are located in the collection on the device, and per box run-length counted on
+    the host into (source, target, count) triples, assembled into a CSR matrix.
 
     With ``Map.admissible`` (see :mod:`vibrojax.setoriented`), ``n_points`` counts only a
     box's test points inside the state space, so ``escape`` is the fraction of its
@@ -222,6 +222,7 @@ def transition_matrix(
     n_points = np.full(n, boxmap.k, dtype=np.int64)
     stats = np.zeros((n, len(boxmap.observables) + 1))
     mine = distributed.share(n)  # this process's rows (all of them in a one-process run)
+
     def add(start, m, targets, st):  # one chunk's rows, on the host
         if boxmap.observables:
             stats[start : start + m] = np.asarray(st)[:m]
@@ -236,9 +237,9 @@ def transition_matrix(
 
     with tqdm(total=mine.stop - mine.start, desc="transition matrix", unit="box",
               disable=not progress) as bar:
-        # a chunk's counts are read one chunk late: while the host assembles them, the
-        # devices map the next chunk and count the current one (reading them at once
-        # would leave the devices idle during the host's part)
+        # a chunk's targets are read one chunk late: while the host counts them, the
+        # devices map the next chunk and locate the current one's targets (reading them
+        # at once would leave the devices idle during the host's part)
         late = None
         for start, m, tk, st in boxmap.image_chunks(boxes):
             now = (start, m, _targets(table, tk), st)

@@ -8,6 +8,7 @@ the independent reference (tests/reference.py) on states of the case's orbit.
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -98,6 +99,36 @@ def test_pinch_outcomes_match_reference():
     assert int(vj.pinch_outcome(10.0, 0.9, 0.7, 0.0, -1.0).hits) * 2 == 10
     assert int(vj.pinch_outcome(50.0, 0.9, 0.7, 0.0, -1.0).hits) * 2 == 38
     assert not bool(vj.pinch_outcome(200.0, 0.9, 0.7, 0.0, -1.0).separated)
+
+
+def test_pinch_early_exit_is_the_fixed_loop_and_the_reference():
+    """The root finder runs the squeezed balls' sequences and the per-lane models' unit
+    sequences with early exit (a while loop, stopped once every lane of the call
+    separated; the lanes that separate early wait for the rest). The frozen state of a
+    separated sequence makes it the fixed loop's result bit for bit, alone and batched,
+    and both match the scalar reference."""
+    rng = np.random.default_rng(5)
+    n = 64
+    mu = np.concatenate([[1.0, 10.0, 50.0, 200.0, 1e4, 1e6], 10 ** rng.uniform(-1, 4, n - 6)])
+    a1, a2 = rng.uniform(0.05, 0.95, n), rng.uniform(0.05, 0.95, n)
+    v0 = np.where(rng.random(n) < 0.5, 0.0, -1.0)
+    q0 = -rng.uniform(0.2, 1.0, n)
+    args = [jnp.asarray(x) for x in (mu, a1, a2, v0, q0)]
+    fixed = jax.jit(jax.vmap(vj.pinch_outcome))(*args)
+    early = jax.jit(jax.vmap(lambda *a: vj.pinch_outcome(*a, early_exit=True)))(*args)
+    for f, e in zip(fixed, early):
+        np.testing.assert_array_equal(np.asarray(e), np.asarray(f))
+    sep = np.asarray(fixed.separated)
+    assert sep.any() and (~sep).any()  # sequences that separate and geometric ones
+    for i in (0, 3, int(np.argmax(~sep)), n - 1):
+        one = vj.pinch_outcome(*(float(x[i]) for x in (mu, a1, a2, v0, q0)), early_exit=True)
+        for f, e in zip(fixed, one):
+            np.testing.assert_array_equal(np.asarray(e), np.asarray(f)[i])
+        rv, rq, rimp, _reng, _rn, rsep = (float(x) for x in R.pinch_outcome(
+            mu[i], a1[i], a2[i], start=(v0[i], q0[i])))
+        assert bool(one.separated) == bool(rsep)
+        np.testing.assert_allclose([float(one.v), float(one.q)], [rv, rq], atol=1e-12)
+        np.testing.assert_allclose(float(one.impulse), rimp, rtol=1e-10)
 
 
 def test_u0_to_zero():

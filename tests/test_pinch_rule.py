@@ -11,6 +11,7 @@ identity of physics.md over long orbits with the simultaneous rule.
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -195,6 +196,32 @@ def test_every_squeezed_ball_is_resolved_whatever_the_batch():
     for x, a, b in zip(info, ia, ib):
         np.testing.assert_array_equal(np.concatenate([np.asarray(a), np.asarray(b)[100:]]),
                                       np.asarray(x))
+
+
+def test_vmap_over_designs_resolves_each_design_as_alone():
+    """Under a vmap over designs the root finder's squeezed-ball rounds run (a while loop,
+    each sequence with early exit) until no design has squeezed lanes left, the designs
+    done early waiting for the rest: each design's step, with resting, carried and
+    squeezed balls, pinches and plastic landings, is the one it gets alone (to rounding:
+    vmap may fuse the arithmetic differently)."""
+    states = jnp.asarray(_pad(_pinch_states()))
+    mus = jnp.asarray([10.0, 50.0, 200.0])
+    base = _model(10.0, "sequential")
+    f = lambda mu, z: vj.impact_map(eqx.tree_at(lambda m: m.mass_ratio, base, mu), z)
+    batched = jax.jit(jax.vmap(f, in_axes=(0, None)))(mus, states)
+    for i, mu in enumerate((10.0, 50.0, 200.0)):
+        z, info = vj.impact_map(_model(mu, "sequential"), states)
+        assert Status.PINCH in np.asarray(info.status)
+        np.testing.assert_array_equal(np.asarray(batched[1].status[i]), np.asarray(info.status))
+        np.testing.assert_array_equal(np.asarray(batched[1].deflector_hits[i]),
+                                      np.asarray(info.deflector_hits))
+        scale = np.array([1.0, ELL, VS, VS])
+        np.testing.assert_allclose(np.asarray(batched[0][i]) / scale, np.asarray(z) / scale,
+                                   rtol=0, atol=1e-10)
+        for name in ("deflector_impulse", "deflector_energy", "flight_time"):
+            np.testing.assert_allclose(np.asarray(getattr(batched[1], name)[i]),
+                                       np.asarray(getattr(info, name)), rtol=1e-9,
+                                       atol=1e-12, err_msg=name)
 
 
 @pytest.mark.parametrize("mu", [10.0, 50.0, 200.0])

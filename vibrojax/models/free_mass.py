@@ -955,7 +955,8 @@ def _lane_sequences(k: _Consts, need, from_carry, m: int) -> PinchOutcome:
     return lax.while_loop(lambda st: jnp.any(st[1]), body, (init, need))[0]
 
 
-def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "sequential"):
+def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "sequential",
+             search: bool = False):
     """Per-lane pinch outcomes (a `_LanePinch`) and whether each was resolved.
 
     A plunger landing on the resting ball and a carried ball reaching the deflector
@@ -970,6 +971,13 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "seque
     is left unfinished (BUDGET).
     Every separation of the sequential sequence whose chatter is bounded by T_c
     (`pinch_chatter_bound`) is closed as a plastic landing (`_close_plastic`).
+
+    ``search`` (static; the root finder's path, never differentiated) runs the squeezed
+    lanes' rounds as a while loop, each sequence with early exit, the replay a fixed
+    number of rounds: the same results, but under a vmap over designs a fixed round is
+    computed for every design whether or not it has squeezed lanes (the bench's sweep of
+    1000 designs took 75.7 s against 32.7). The unit sequences depend on the model only:
+    a fixed loop, which XLA hoists out of the scan over an orbit's steps.
     """
     dt = c.g0.dtype
     one = jnp.ones((), dt)
@@ -996,18 +1004,23 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "seque
         idx = jnp.nonzero(todo, size=m, fill_value=0)[0]
         dest = jnp.where(todo[idx], idx, n)  # padding slots write nowhere
         ks = _take(k, idx)
-        sq = jax.vmap(lambda mu, a1, a2, v, q: pinch_outcome(mu, a1, a2, v, q, SQUEEZE_ITERS),
+        sq = jax.vmap(lambda mu, a1, a2, v, q: pinch_outcome(mu, a1, a2, v, q, SQUEEZE_ITERS,
+                                                             early_exit=search),
                       in_axes=tuple(0 if jnp.ndim(x) else None for x in (ks.mu, ks.a1, ks.a2))
                       + (0, 0))(ks.mu, ks.a1, ks.a2, vy0[idx], p0[idx])
         cols = PinchOutcome(*(full.at[dest].set(part, mode="drop") for full, part in zip(cols, sq)))
         return cols, todo.at[dest].set(False, mode="drop")
 
-    # a static number of rounds, each skipped once every squeezed lane is done: reverse
-    # mode differentiates this (the replay runs it too), a while loop it could not
-    rounds = -(-n // m)
-    v_f, q_f, imp, eng, hits, sep, ok = lax.fori_loop(
-        0, rounds, lambda _, st: lax.cond(jnp.any(st[1]), gather, lambda st: st, st),
-        (cols, squeeze))[0]
+    # the replay: a static number of rounds, each skipped once every squeezed lane is
+    # done, since reverse mode differentiates it and a while loop it could not
+    if search:
+        out = lax.while_loop(lambda st: jnp.any(st[1]), gather, (cols, squeeze))[0]
+    else:
+        rounds = -(-n // m)
+        out = lax.fori_loop(0, rounds, lambda _, st: lax.cond(jnp.any(st[1]), gather,
+                                                              lambda st: st, st),
+                            (cols, squeeze))[0]
+    v_f, q_f, imp, eng, hits, sep, ok = out
     # Zeno closure of the sequential sequence (both rules for a squeezed ball): a
     # separation whose chatter ends within T_c is a plastic landing.
     seq = squeeze if rule != "sequential" else jnp.ones_like(squeeze)
@@ -1243,7 +1256,7 @@ def _search_flat(model: FreeMassDrill, z, budget: int, retry: tuple):
     kind0 = c.kind
     c = legs(k, c, budget, retry)
     m = _squeeze_buffer(retry, zf.shape[0])
-    pinch, ok = _pinches(k, c, squeeze, zd[:, 3], p0, m, model.pinch_rule)
+    pinch, ok = _pinches(k, c, squeeze, zd[:, 3], p0, m, model.pinch_rule, search=True)
     c = c._replace(done=c.done & ok)
     zn, info = _output(model, k, zf, zd, c, valid, carry, pinch, batch)
     return zn, info, _Record(valid, carry, squeeze, kind0, c.outcome, c.hits, c.s, c.done)

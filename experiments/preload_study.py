@@ -22,4 +22,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    from vibrojax import distributed
+
+    distributed.use_cores()  # one JAX CPU device per core: the designs split over them
     main()

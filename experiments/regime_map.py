@@ -133,4 +133,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    from vibrojax import distributed
+
+    distributed.use_cores()  # one JAX CPU device per core: the designs split over them
     main()

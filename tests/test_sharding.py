@@ -1,4 +1,5 @@
-"""Results do not depend on the number of devices the test points are sharded over."""
+"""Results do not depend on the number of devices the test points (or a sweep's designs)
+are sharded over."""
 
 import os
 import subprocess
@@ -55,7 +56,17 @@ SCRIPT = textwrap.dedent(
     D = transition_matrix(drill_map(FreeMassDrill()), BoxSet.full(dgrid, 9),
                           MonteCarlo(32, seed=2), progress=False, chunk=16384)
     d = D.counts.tocoo()
-    np.savez(sys.argv[1], keys=boxes.keys, row=c.row, col=c.col, data=c.data,
+
+    # a sweep: five designs, two on one device and three on the other (split_map's
+    # device parts: each a plain program, so the same orbits as on one device)
+    from vibrojax.measures import step_samples, time_averages
+    from vibrojax.sweep import designs, initial_states
+    sm, _ = designs(mass_ratio=[2.0, 20.0, 200.0, 500.0, 1000.0])
+    sz = jnp.asarray(initial_states(FreeMassDrill(), 3, seed=1))[:, None]
+    ta = time_averages(sm, sz, 40)
+    ss = step_samples(sm, sz, 4, discard=30)
+    np.savez(sys.argv[1], senergy=ta.energy, stime=ta.time, sfinal=ta.final,
+             sstates=ss.states, sstatus=ss.status, keys=boxes.keys, row=c.row, col=c.col, data=c.data,
              bkeys=bb.keys, brow=u.row, bcol=u.col, bdata=u.data, bn=U.n_points,
              bx2=U.observables["x2"], drow=d.row, dcol=d.col, ddata=d.data, dn=D.n_points,
              dimpulse=D.observables["deflector_impulse"])
@@ -87,6 +98,9 @@ def test_one_and_two_devices_agree(tmp_path):
     assert one["bkeys"].size > 100
     # the drill's matrix: most test points admissible and mapped into the domain
     assert one["ddata"].sum() > 0.5 * 32 * 2**9 and np.isfinite(one["dimpulse"]).sum() > 100
+    # the sweep: every orbit ran, most hit the deflector (on one device as on two, below)
+    assert one["stime"].shape == (3, 5) and np.all(one["stime"] > 0)
+    assert (one["senergy"] > 0).sum() >= 10 and one["sstates"].shape == (3, 5, 4, 4)
     # x2 is the mean of x^2 over a box's admissible test points (y > -0.3): NaN where the
     # box has none (y <= -0.3; -0.3 is a box edge), else between min and max of x^2 there
     w = HENON_GRID.width(11)

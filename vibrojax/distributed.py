@@ -32,6 +32,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
@@ -225,19 +226,45 @@ def gather_any(x: np.ndarray) -> np.ndarray:
     return x if jax.process_count() == 1 else _allgather(x).any(axis=0)
 
 
-def split_map(fn: Callable[[slice], Any], n: int) -> Any:
+def split_map(fn: Callable[..., Any], n: int, *, devices: bool = False) -> Any:
     """``fn(items)`` over ``n`` items split among the processes, gathered: ``fn`` takes a
     slice of ``range(n)`` and returns a pytree of arrays whose leading axis runs over those
     items; every process gets the pytree for all ``n`` items (as NumPy arrays when there
     are several processes). A process whose share is empty runs ``fn`` on the first item
-    and drops it, so that every process compiles and calls the same collectives."""
+    and drops it, so that every process compiles and calls the same collectives.
+
+    With ``devices``, a process's share is split again over its local devices
+    (`use_cores`: one per core), and ``fn(items, device)`` is called for each part (it puts
+    its inputs on ``device``): JAX dispatches each call without waiting for the previous
+    one, so the parts run side by side, each a plain single-device program, the same
+    program as on one device (a ``shard_map`` over the devices compiles to code that
+    rounds differently, and a chaotic orbit then separates from its one-device run)."""
+    call = (lambda part: _over_devices(fn, part)) if devices else fn
     if jax.process_count() == 1:
-        return fn(slice(0, n))
+        return call(slice(0, n))
     mine = share(n)
     empty = mine.start == mine.stop
-    leaves, tree = jax.tree_util.tree_flatten(fn(slice(0, 1) if empty else mine))
+    leaves, tree = jax.tree_util.tree_flatten(call(slice(0, 1) if empty else mine))
     parts = [np.asarray(x)[:0] if empty else np.asarray(x) for x in leaves]
     return jax.tree_util.tree_unflatten(tree, [gather_concat(x) for x in parts])
+
+
+def _over_devices(fn: Callable[[slice, Any], Any], part: slice) -> Any:
+    """``fn(items, device)`` on contiguous blocks of ``part``, one per local device (fewer
+    when there are fewer items), concatenated on the first device."""
+    devices = jax.local_devices()
+    n = part.stop - part.start
+    k = max(1, min(len(devices), n))
+    if k == 1:
+        return fn(part, devices[0])
+    # the last part first: the inputs usually live on the first device, and a part's
+    # slicing there would wait behind the first part's whole computation
+    outs = []
+    for i in reversed(range(k)):
+        b = block(n, k, i)
+        outs.insert(0, fn(slice(part.start + b.start, part.start + b.stop), devices[i]))
+    return jax.tree_util.tree_map(
+        lambda *xs: jnp.concatenate([jax.device_put(x, devices[0]) for x in xs]), *outs)
 
 
 def sync(name: str) -> None:

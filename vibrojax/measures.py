@@ -378,10 +378,12 @@ def time_averages(model: FreeMassDrill, z0, n_impacts: int, discard: int = 0, *,
     removal = RemovalModel() if removal is None else removal
     models, B, perm, D, E = design_batch(model, z0.shape[:-1])
     z = _to_designs(z0, B, perm, D, E)
-    # in a multi-process run each process averages its share of the designs
+    # in a multi-process run each process averages its share of the designs, split again
+    # over its devices
     zf, sums, first_land, z_start = distributed.split_map(
-        lambda part: _averages(_designs(models, part), z[part], removal, n_impacts, discard,
-                               budget, D > 1), D)
+        lambda part, dev: _averages(*jax.device_put((_designs(models, part), z[part], removal),
+                                                    dev), n_impacts, discard, budget, D > 1),
+        D, devices=True)
 
     def back(a):
         return _from_designs(jnp.asarray(a), B, perm)
@@ -486,6 +488,7 @@ def step_samples(model: FreeMassDrill, z0, n_keep: int, discard: int = 0, *,
     models, B, perm, D, E = design_batch(model, z0.shape[:-1])
     z = _to_designs(z0, B, perm, D, E)
     out = distributed.split_map(
-        lambda part: _samples(_designs(models, part), z[part], n_keep, discard, budget, D > 1),
-        D)
+        lambda part, dev: _samples(*jax.device_put((_designs(models, part), z[part]), dev),
+                                   n_keep, discard, budget, D > 1),
+        D, devices=True)
     return StepSamples(*(_from_designs(jnp.asarray(a), B, perm) for a in out))

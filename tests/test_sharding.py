@@ -66,7 +66,8 @@ SCRIPT = textwrap.dedent(
     ta = time_averages(sm, sz, 40)
     ss = step_samples(sm, sz, 4, discard=30)
     np.savez(sys.argv[1], senergy=ta.energy, stime=ta.time, sfinal=ta.final,
-             sstates=ss.states, sstatus=ss.status, keys=boxes.keys, row=c.row, col=c.col, data=c.data,
+             sstates=ss.states, sstatus=ss.status,
+             keys=boxes.keys, row=c.row, col=c.col, data=c.data,
              bkeys=bb.keys, brow=u.row, bcol=u.col, bdata=u.data, bn=U.n_points,
              bx2=U.observables["x2"], drow=d.row, dcol=d.col, ddata=d.data, dn=D.n_points,
              dimpulse=D.observables["deflector_impulse"])

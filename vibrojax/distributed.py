@@ -251,12 +251,13 @@ def split_map(fn: Callable[..., Any], n: int, *, devices: bool = False) -> Any:
 
 def _over_devices(fn: Callable[[slice, Any], Any], part: slice) -> Any:
     """``fn(items, device)`` on contiguous blocks of ``part``, one per local device (fewer
-    when there are fewer items), concatenated on the first device."""
+    when there are fewer items), concatenated on the first device; one block gets device
+    None (``jax.device_put`` then leaves the inputs where JAX's default puts them)."""
     devices = jax.local_devices()
     n = part.stop - part.start
     k = max(1, min(len(devices), n))
     if k == 1:
-        return fn(part, devices[0])
+        return fn(part, None)
     # the last part first: the inputs usually live on the first device, and a part's
     # slicing there would wait behind the first part's whole computation
     outs = []

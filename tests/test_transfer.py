@@ -302,3 +302,45 @@ def test_row_triplets_count_each_rows_targets():
                   for v, n in Counter(pos[i].tolist()).items() if v < size)
     assert sorted(zip(r.tolist(), t.tolist(), c.tolist())) == want
     assert np.all(np.diff(r) >= 0) and 7 not in r and (c[r == 8] == 64).all()
+
+
+def test_dense_and_sorted_key_lookups_count_alike(monkeypatch):
+    """The dense key -> position table (depths up to DENSE_LOOKUP_DEPTH) and the binary
+    search in the sorted keys give the same counts, escapes and point numbers, on a
+    sparse covering whose images also land in boxes outside it, outside the domain and
+    (admissible part) outside the state space."""
+    import vibrojax.transfer as transfer
+
+    cover = relative_attractor(henon, HENON_GRID, 12, 32, progress=False)
+    part = BoxSet(HENON_GRID, 12, cover.keys[::2])  # every other box: many images miss
+    f = vj.Map(lambda z: jax.vmap(henon)(z), batched=True,
+               admissible=lambda z: z[:, 0] > -0.9)
+    results = {}
+    for depth in (transfer.DENSE_LOOKUP_DEPTH, -1):
+        monkeypatch.setattr(transfer, "DENSE_LOOKUP_DEPTH", depth)
+        assert transfer._locator(part)[1] == (depth >= 12)
+        results[depth] = transition_matrix(f, part, 64, progress=False)
+    a, b = results.values()
+    assert 0.05 < a.escape.mean() < 0.95 and a.escape.max() == 1.0
+    assert (a.counts != b.counts).nnz == 0 and a.counts.nnz > len(part)
+    np.testing.assert_array_equal(a.n_points, b.n_points)
+    np.testing.assert_array_equal(a.escape, b.escape)
+
+
+def test_targets_locate_keys_in_the_collection_both_ways(monkeypatch):
+    """Each image key's position (a dict as the reference): keys of the collection, the
+    first and last key of the grid among them, keys not in it, escaped (-1) and
+    inadmissible (-2) points; per box the inadmissible ones are counted."""
+    import vibrojax.transfer as transfer
+
+    keys = np.array([0, 3, 5, 15])
+    boxes = BoxSet(UNIT, 4, keys)
+    tk = np.array([[0, 3, 5, 15, 1, -1], [-2, 2, 15, -2, 0, 14]])
+    where = {int(k): i for i, k in enumerate(keys)}
+    for depth in (transfer.DENSE_LOOKUP_DEPTH, -1):
+        monkeypatch.setattr(transfer, "DENSE_LOOKUP_DEPTH", depth)
+        table, dense, missing = transfer._locator(boxes)
+        pos, bad = (np.asarray(a) for a in transfer._targets(table, jnp.asarray(tk), dense))
+        np.testing.assert_array_equal(pos, [[where.get(int(k), missing) for k in row] for row in tk])
+        np.testing.assert_array_equal(bad, [0, 2])
+        assert dense == (depth >= 4) and missing >= len(keys)

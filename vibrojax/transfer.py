@@ -26,7 +26,7 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from functools import cached_property
+from functools import cached_property, partial
 
 import jax
 import jax.numpy as jnp
@@ -161,13 +161,36 @@ class TransferOperator:
         return sp.csr_matrix(sp.diags(1.0 / self.n_points) @ self.counts)
 
 
-@jax.jit
-def _targets(table: jax.Array, tk: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Per test point of the image keys ``tk`` ``(B, k)``: its target's position in
-    ``table`` (``table.size`` for escaped points and for points outside the state space,
-    key ``INADMISSIBLE``), and per box the number of the latter."""
-    pos, found = lookup(table, tk)
-    return jnp.where(found, pos, table.size), jnp.sum(tk == INADMISSIBLE, axis=1)
+#: Transition matrices at depths up to this locate the image keys in a dense table of
+#: ``2**depth + 1`` int32 positions (16 MiB at 22): one gather per test point instead of
+#: a binary search in the sorted keys (a tenth of the pipeline's time on the drill at
+#: depth 12 went to the search).
+DENSE_LOOKUP_DEPTH = 22
+
+
+def _locator(boxes: BoxSet) -> tuple[jax.Array, bool, int]:
+    """What :func:`_targets` locates image keys of ``boxes`` in: the table (on the
+    device), whether it is dense, and the position it gives keys not in ``boxes``."""
+    if boxes.depth <= DENSE_LOOKUP_DEPTH:
+        n = len(boxes)
+        inverse = np.full((1 << boxes.depth) + 1, n, dtype=np.int32)  # last: keys < 0
+        inverse[boxes.keys] = np.arange(n, dtype=np.int32)
+        return jnp.asarray(inverse), True, n
+    table = lookup_table(boxes)
+    return table, False, int(table.size)
+
+
+@partial(jax.jit, static_argnames="dense")
+def _targets(table: jax.Array, tk: jax.Array, dense: bool) -> tuple[jax.Array, jax.Array]:
+    """Per test point of the image keys ``tk`` ``(B, k)``: its target's position in the
+    collection (the locator's missing position for escaped points and for points outside
+    the state space, key ``INADMISSIBLE``), and per box the number of the latter."""
+    if dense:  # table[key]: the position of key, or the missing one; table[-1] for keys < 0
+        pos = table[jnp.where(tk >= 0, tk, table.size - 1)]
+    else:
+        pos, found = lookup(table, tk)
+        pos = jnp.where(found, pos, table.size)
+    return pos, jnp.sum(tk == INADMISSIBLE, axis=1)
 
 
 def _row_triplets(pos: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -217,7 +240,7 @@ def transition_matrix(
     if isinstance(boxmap, OuterBoxMap):
         return _box_graph(boxmap, boxes, progress)
     n = len(boxes)
-    table = lookup_table(boxes) if n else None
+    table, dense, missing = _locator(boxes) if n else (None, False, 0)
     rows, cols, vals = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
     n_points = np.full(n, boxmap.k, dtype=np.int64)
     stats = np.zeros((n, len(boxmap.observables) + 1))
@@ -227,7 +250,7 @@ def transition_matrix(
         if boxmap.observables:
             stats[start : start + m] = np.asarray(st)[:m]
         pos, outside = (np.asarray(a)[:m] for a in targets)
-        r, t, c = _row_triplets(pos.astype(np.int64), int(table.size))
+        r, t, c = _row_triplets(pos.astype(np.int64), missing)
         rows.append(start + r)
         cols.append(t)
         vals.append(c)
@@ -242,7 +265,7 @@ def transition_matrix(
         # at once would leave the devices idle during the host's part)
         late = None
         for start, m, tk, st in boxmap.image_chunks(boxes):
-            now = (start, m, _targets(table, tk), st)
+            now = (start, m, _targets(table, tk, dense), st)
             if late is not None:
                 add(*late)
             late = now

@@ -604,7 +604,7 @@ def _pipeline():
     grid = BoxGrid([0.0, 0.0, -0.4, -3.5], [2 * np.pi, 5e-3, 0.4, 1.5],
                    periodic=[True, False, False, False])
     boxes = BoxSet.full(grid, 12)
-    return pipeline_throughput(f, boxes, 256, 2)
+    return pipeline_throughput(f, boxes, 256, 5)  # ~0.3 s a run; the VM jitters by 10 %
 
 
 if __name__ == "__main__":

@@ -483,4 +483,7 @@ def _report(res: dict) -> None:
 
 
 if __name__ == "__main__":
+    from vibrojax import distributed
+
+    distributed.use_cores()  # one JAX CPU device per core: the ensembles split over them
     main()

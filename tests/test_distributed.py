@@ -45,6 +45,28 @@ def test_blocks_tile_the_items_in_process_order():
             assert max(sizes) - min(sizes) <= 1
 
 
+def test_side_by_side_runs_the_calls_at_once_and_keeps_their_order():
+    import threading
+
+    import pytest
+
+    barrier = threading.Barrier(3, timeout=30)  # passes only if all three run at once
+
+    def call(i):
+        barrier.wait()
+        return i * i
+
+    assert distributed.side_by_side([lambda i=i: call(i) for i in range(3)]) == [0, 1, 4]
+    assert distributed.side_by_side([lambda: threading.current_thread()]) == [
+        threading.current_thread()]  # one call: in this thread
+
+    def boom():
+        raise ValueError("block 1 failed")
+
+    with pytest.raises(ValueError, match="block 1 failed"):
+        distributed.side_by_side([lambda: 0, boom])
+
+
 def test_one_process_run_is_the_identity():
     x = np.arange(5)
     assert distributed.process_count() == 1 and distributed.is_writer()

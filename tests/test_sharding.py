@@ -65,7 +65,20 @@ SCRIPT = textwrap.dedent(
     sz = jnp.asarray(initial_states(FreeMassDrill(), 3, seed=1))[:, None]
     ta = time_averages(sm, sz, 40)
     ss = step_samples(sm, sz, 4, discard=30)
+
+    # an ensemble: 90 orbits, 45 on each device, each block in its own host loop; after
+    # 400 impacts some landed (their lanes are repacked) and some still bounce
+    import vibrojax.transient as transient
+    from vibrojax.transient import ensemble_lifetimes, seed_like_states
+    transient.SPLIT_ORBITS = 2  # split even this small ensemble
+    loops, run_all = [], transient.distributed.side_by_side
+    transient.distributed.side_by_side = lambda calls: loops.append(len(calls)) or run_all(calls)
+    ens = ensemble_lifetimes(FreeMassDrill(), seed_like_states(90, seed=4), 400, chunk=50)
+    transient.distributed.side_by_side = run_all
+    assert loops == [devices], loops  # one host loop per device
     np.savez(sys.argv[1], senergy=ta.energy, stime=ta.time, sfinal=ta.final,
+             eimpacts=ens.impacts, efinal=ens.final_state, eimpulse=ens.deflector_impulse,
+             ecensored=ens.censored,
              sstates=ss.states, sstatus=ss.status,
              keys=boxes.keys, row=c.row, col=c.col, data=c.data,
              bkeys=bb.keys, brow=u.row, bcol=u.col, bdata=u.data, bn=U.n_points,
@@ -102,6 +115,8 @@ def test_one_and_two_devices_agree(tmp_path):
     # the sweep: every orbit ran, most hit the deflector (on one device as on two, below)
     assert one["stime"].shape == (3, 5) and np.all(one["stime"] > 0)
     assert (one["senergy"] > 0).sum() >= 10 and one["sstates"].shape == (3, 5, 4, 4)
+    # the ensemble: some orbits landed within the 400 impacts, some did not
+    assert 0 < one["ecensored"].sum() < 90 and np.all(one["eimpacts"] >= 1)
     # x2 is the mean of x^2 over a box's admissible test points (y > -0.3): NaN where the
     # box has none (y <= -0.3; -0.3 is a box edge), else between min and max of x^2 there
     w = HENON_GRID.width(11)

@@ -28,7 +28,8 @@ from __future__ import annotations
 import os
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import jax
@@ -266,6 +267,18 @@ def _over_devices(fn: Callable[[slice, Any], Any], part: slice) -> Any:
         outs.insert(0, fn(slice(part.start + b.start, part.start + b.stop), devices[i]))
     return jax.tree_util.tree_map(
         lambda *xs: jnp.concatenate([jax.device_put(x, devices[0]) for x in xs]), *outs)
+
+
+def side_by_side(calls: Sequence[Callable[[], Any]]) -> list[Any]:
+    """Run the callables at once, one thread each (a single one in this thread), and
+    return their results in order; an exception in one is raised here once all have
+    ended. For host loops that each drive one device: their dispatches, transfers and
+    compilations (jit compiles a program once per device) overlap."""
+    if len(calls) == 1:
+        return [calls[0]()]
+    with ThreadPoolExecutor(len(calls)) as pool:
+        futures = [pool.submit(call) for call in calls]
+        return [f.result() for f in futures]
 
 
 def sync(name: str) -> None:

@@ -96,6 +96,11 @@ MAX_RETRIES = 2
 #: Working-set sizes: the live lanes are packed into the smallest of ``E`` and
 #: ``MIN_BUCKET · 8^k`` that holds them (one compilation per size, shared across models).
 MIN_BUCKET = 64
+#: Ensembles of at least this many orbits are split over the local devices (one block per
+#: device); smaller ones run on the first device: jit compiles a program once per device
+#: (~4 s per working-set size for the drill's map here), which the split then costs more
+#: than it saves.
+SPLIT_ORBITS = 1024
 
 
 # --------------------------------------------------------------------------- initial states
@@ -248,9 +253,12 @@ def _check_states(z0, name: str) -> np.ndarray:
 def _drive(model: FreeMassDrill, z0: np.ndarray, max_steps: int, chunk: int, budget: int,
            mode: int, progress: bool, desc: str, target: float = 0.0) -> dict[str, np.ndarray]:
     """Host loop: advance the live lanes chunk by chunk, packed into a working set of the
-    smallest bucket size that holds them; stop when no lane is live."""
+    smallest bucket size that holds them; stop when no lane is live.
+
+    An ensemble of at least `SPLIT_ORBITS` orbits is split into one contiguous block per
+    local device (`use_cores`: one per core), each driven by its own loop on its device,
+    the loops in threads side by side (`distributed.side_by_side`)."""
     E = z0.shape[0]
-    dt = jnp.result_type(float)
     host = {
         "z": z0.copy(), "alive": np.ones(E, bool), "steps": np.zeros(E, np.int64),
         "retries": np.zeros(E, np.int32), "failed": np.zeros(E, bool),
@@ -258,32 +266,46 @@ def _drive(model: FreeMassDrill, z0: np.ndarray, max_steps: int, chunk: int, bud
         "impulse": np.zeros(E), "energy": np.zeros(E), "hits": np.zeros(E, np.int64),
         "landings": np.zeros(E, np.int64), "returned": np.zeros(E, bool),
     }
-    types = {"steps": jnp.int32, "retries": jnp.int32, "status": jnp.int32, "hits": jnp.int32,
-             "landings": jnp.int32, "alive": bool, "failed": bool, "returned": bool}
-    sizes = _buckets(E)
+    devices = jax.local_devices()
+    parts = len(devices) if E >= max(SPLIT_ORBITS, len(devices)) else 1
     bar = None
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=E, desc=desc, unit="orbit")
-    limit = jnp.asarray(max_steps, jnp.int32)
+    distributed.side_by_side([
+        functools.partial(_block_loop, model, host, distributed.block(E, parts, i),
+                          devices[i] if parts > 1 else None, max_steps, target, chunk, budget,
+                          mode, bar) for i in range(parts)])
+    if bar is not None:
+        bar.close()
+    return host
+
+
+def _block_loop(model: FreeMassDrill, host: dict[str, np.ndarray], part: slice, device,
+                max_steps: int, target: float, chunk: int, budget: int, mode: int, bar) -> None:
+    """`_drive`'s loop over the lanes ``part`` of ``host`` on ``device`` (None: JAX's
+    default device), writing its results into ``host``; it ends when no lane is live."""
+    dt = np.dtype(jnp.result_type(float))
+    types = {"steps": np.int32, "retries": np.int32, "status": np.int32, "hits": np.int32,
+             "landings": np.int32, "alive": bool, "failed": bool, "returned": bool}
+    sizes = _buckets(part.stop - part.start)
+    model, limit, goal = jax.device_put(
+        (model, np.asarray(max_steps, np.int32), np.asarray(target, dt)), device)
     while True:
-        work = np.flatnonzero(host["alive"])
+        work = part.start + np.flatnonzero(host["alive"][part])
         if work.size == 0:
-            break
+            return
         size = next(s for s in sizes if s >= work.size)
         idx = np.concatenate([work, np.full(size - work.size, work[0])])
-        real = np.arange(size) < work.size
-        lanes = _Lanes(**{k: jnp.asarray(v[idx], types.get(k, dt)) for k, v in host.items()})
-        lanes = lanes._replace(alive=lanes.alive & jnp.asarray(real))
-        out = _advance(model, lanes, limit, jnp.asarray(target, dt), chunk, budget, mode)
+        cols = {k: np.asarray(v[idx], types.get(k, dt)) for k, v in host.items()}
+        cols["alive"] &= np.arange(size) < work.size  # the padding is not live
+        out = _advance(model, jax.device_put(_Lanes(**cols), device), limit, goal, chunk,
+                       budget, mode)
         for k, v in out._asdict().items():
             host[k][work] = np.asarray(v)[: work.size]
         if bar is not None:
             bar.update(int(work.size - host["alive"][work].sum()))
             bar.set_postfix(live=int(host["alive"].sum()), steps=int(host["steps"].max()))
-    if bar is not None:
-        bar.close()
-    return host
 
 
 def ensemble_lifetimes(model: FreeMassDrill, z0, max_impacts: int, *, chunk: int = 256,
@@ -309,11 +331,21 @@ def ensemble_lifetimes(model: FreeMassDrill, z0, max_impacts: int, *, chunk: int
     ``flight_time`` (the stack phase after it); for censored orbits both are the time
     simulated.
 
-    Reproducibility: a call is deterministic, but XLA rounds a batch of one shape
-    differently from another (vectorised remainders, fusion), and orbits separate by
-    ~30× per impact, so a lane's lifetime depends on the ensemble it ran in after ~10
-    impacts. A single-state ensemble is bit-identical to :func:`vibrojax.simulate`; for
-    larger ones only the statistics are reproducible (as for any chaotic orbit).
+    With several local devices (`vibrojax.distributed.use_cores`: one per core) an
+    ensemble of at least `SPLIT_ORBITS` orbits is split into one block per device, each
+    driven in its own working set, the devices side by side (4096 orbits of the seed's
+    kind to 3000 impacts: 4.4 s warm on two CPU devices against 15.4 s on one; the first
+    call compiles for each device).
+
+    Reproducibility: a call is deterministic. The map computes a lane alike in any batch
+    of up to ``free_mass.CHUNK`` lanes (larger batches run in chunks, which round
+    differently within the root finder's tolerance), so an ensemble of up to ``CHUNK``
+    orbits gives the same orbits on any number of devices, bit for bit
+    (tests/test_sharding.py), and a single-state ensemble is bit-identical to
+    :func:`vibrojax.simulate`. Orbits separate by ~30× per impact, so any change of
+    rounding (a larger ensemble on another device count, another JAX version or CPU)
+    changes single lifetimes after ~10 impacts: then only the statistics are
+    reproducible (as for any chaotic orbit).
     """
     z0 = _check_states(z0, "ensemble_lifetimes")
     if not isinstance(max_impacts, (int, np.integer)) or max_impacts < 1:

@@ -731,21 +731,15 @@ def pipeline_throughput(
     called on exactly the chunks the pipeline evaluates (same boxes per call, same
     padding), with the test points made beforehand and not timed; with several devices
     each chunk is sharded over them as in the pipeline. Both rates are the best of
-    ``repeats`` timed runs after a compiling warm-up run; ``ratio`` is pipeline / map.
+    ``repeats`` timed runs after a compiling warm-up run, the two run alternately;
+    ``ratio`` is pipeline / map.
     """
     boxmap = BoxMap(f, boxes.grid, points, chunk=chunk)
     n_points = len(boxes) * boxmap.k
 
-    def best(run: Callable[[], object]) -> float:
-        run()
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            run()
-            times.append(time.perf_counter() - t0)
-        return min(times)
+    def pipeline() -> None:
+        transition_matrix(f, boxes, points, chunk=chunk, progress=False)
 
-    t_pipe = best(lambda: transition_matrix(f, boxes, points, chunk=chunk, progress=False))
     n = boxes.grid.ndim
     b = boxmap.batch_for(len(boxes))
     sharding = NamedSharding(Mesh(np.array(jax.local_devices()), ("points",)),
@@ -773,7 +767,15 @@ def pipeline_throughput(
     def bare() -> None:
         jax.block_until_ready([fv(x) for x in chunks])
 
-    t_map = best(bare)
+    def seconds(run: Callable[[], None]) -> float:
+        t0 = time.perf_counter()
+        run()
+        return time.perf_counter() - t0
+
+    pipeline(), bare()  # compile
+    # alternately, so that a slow spell of a shared machine hits both rates alike
+    times = np.array([[seconds(pipeline), seconds(bare)] for _ in range(repeats)])
+    t_pipe, t_map = times.min(axis=0)
     pipe, raw = n_points / t_pipe, n_points / t_map
     return {
         "pipeline_points_per_s": pipe,

@@ -97,10 +97,11 @@ MAX_RETRIES = 2
 #: ``MIN_BUCKET · 8^k`` that holds them (one compilation per size, shared across models).
 MIN_BUCKET = 64
 #: Ensembles of at least this many orbits are split over the local devices (one block per
-#: device); smaller ones run on the first device: jit compiles a program once per device
-#: (~4 s per working-set size for the drill's map here), which the split then costs more
-#: than it saves.
-SPLIT_ORBITS = 1024
+#: device); smaller ones run on the first device. jit compiles a program once per device
+#: (~8 s per working-set size for the drill's map here), and in a first call that costs
+#: about what the split saves at ~10⁴ orbits (2000 orbits of the seed's kind to their first
+#: landing: 47 s split against 29 s in a first call, 2.7 s against 5.9 s warm).
+SPLIT_ORBITS = 8192
 
 
 # --------------------------------------------------------------------------- initial states
@@ -333,9 +334,9 @@ def ensemble_lifetimes(model: FreeMassDrill, z0, max_impacts: int, *, chunk: int
 
     With several local devices (`vibrojax.distributed.use_cores`: one per core) an
     ensemble of at least `SPLIT_ORBITS` orbits is split into one block per device, each
-    driven in its own working set, the devices side by side (4096 orbits of the seed's
-    kind to 3000 impacts: 4.4 s warm on two CPU devices against 15.4 s on one; the first
-    call compiles for each device).
+    driven in its own working set, the devices side by side (10⁴ orbits of the seed's
+    kind to their first landing: 15 s warm on two CPU devices against 43 s on one; the
+    first call, which compiles for each device, 62–72 s against 68–76 s).
 
     Reproducibility: a call is deterministic. The map computes a lane alike in any batch
     of up to ``free_mass.CHUNK`` lanes (larger batches run in chunks, which round

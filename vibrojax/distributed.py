@@ -272,8 +272,9 @@ def _over_devices(fn: Callable[[slice, Any], Any], part: slice) -> Any:
 def side_by_side(calls: Sequence[Callable[[], Any]]) -> list[Any]:
     """Run the callables at once, one thread each (a single one in this thread), and
     return their results in order; an exception in one is raised here once all have
-    ended. For host loops that each drive one device: their dispatches, transfers and
-    compilations (jit compiles a program once per device) overlap."""
+    ended. For host loops that each drive one device: their device work, dispatches and
+    transfers overlap (their compilations hardly do: jit compiles a program once per
+    device, two impact maps took 9.3 s in two threads against 11.0 s one after the other)."""
     if len(calls) == 1:
         return [calls[0]()]
     with ThreadPoolExecutor(len(calls)) as pool:

@@ -163,8 +163,8 @@ class TransferOperator:
 
 #: Transition matrices at depths up to this locate the image keys in a dense table of
 #: ``2**depth + 1`` int32 positions (16 MiB at 22): one gather per test point instead of
-#: a binary search in the sorted keys (a tenth of the pipeline's time on the drill at
-#: depth 12 went to the search).
+#: a binary search in the sorted keys (on the drill at depth 12, 0.5 ms against ~5 ms of a
+#: ~80 ms chunk).
 DENSE_LOOKUP_DEPTH = 22
 
 

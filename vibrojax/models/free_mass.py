@@ -792,11 +792,22 @@ def _from_flight(k: _Consts, c: _Carry, f: _Flight, fly) -> _Carry:
         outcome=jnp.where(found, LegEnd.PLUNGER, c.outcome).astype(jnp.int32), iters=f.iters)
 
 
-def _finish(k: _Consts, z, c: _Carry, valid, carry, pinch):
+def _cos_sin(x, once=None):
+    """(cos x, sin x); with ``once`` (`_opaque_one`) computed once into buffers
+    (`materialize`): XLA's CPU fusion otherwise evaluates them, scalar library calls in
+    float64, again in each output fusion of the finish that uses them. The same calls,
+    so the same values; the replay, which reverse mode differentiates, passes no ``once``
+    (``materialize`` is a while loop)."""
+    if once is None:
+        return jnp.cos(x), jnp.sin(x)
+    return materialize(lambda p: (jnp.cos(p), jnp.sin(p)), (x,), once)
+
+
+def _finish(k: _Consts, z, c: _Carry, valid, carry, pinch, once=None):
     """Turn the final loop state into the next map state and the info (dimensionless)."""
     X0, Vx0, Vy0 = z[..., 1], z[..., 2], z[..., 3]
     ph, s = c.ph, c.s
-    cph, sph = jnp.cos(ph), jnp.sin(ph)
+    cph, sph = _cos_sin(ph, once)
     A, mu, eg, a = k.A, k.mu, k.eps_g, k.a
 
     # (1) ordinary plunger impact: Eqs. (24)-(26) with physics.md (2).
@@ -822,7 +833,7 @@ def _finish(k: _Consts, z, c: _Carry, valid, carry, pinch):
     holds = cph <= cth
     dstack = jnp.where(holds & ~stuck, jnp.maximum(ph_r - ph, 0.0), 0.0)
     ph_land = jnp.mod(ph + dstack, TWO_PI)
-    c_l, s_l = jnp.cos(ph_land), jnp.sin(ph_land)
+    c_l, s_l = _cos_sin(ph_land, once)
     imp_stack = (eg + mu * (eg + a)) * dstack - mu * A * (s_l - sph)
     # In a carried pinch the ball momentum at arrival is v = q = −lam: impulse per unit
     # direction already includes it (direction (−1, −1)); from rest the direction is (0, −1).
@@ -1175,12 +1186,13 @@ def _squeeze_buffer(retry: tuple, n: int) -> int:
     return _buffer(n, retry[0][1] if retry else 0.0)
 
 
-def _output(model: FreeMassDrill, k: _Consts, zf, zd, c: _Carry, valid, carry, pinch, batch):
+def _output(model: FreeMassDrill, k: _Consts, zf, zd, c: _Carry, valid, carry, pinch, batch,
+            once=None):
     """The next state and info in SI units, shaped like the input (shared by the root
     finder's path and the replay)."""
     dt = zf.dtype
     ell, _, vel = (jnp.asarray(v, dt) for v in model.scales())
-    zn, info = _finish(k, zd, c, valid, carry, pinch)
+    zn, info = _finish(k, zd, c, valid, carry, pinch, once)
     tscale = 1.0 / model.omega
     zn = jnp.stack([zn[:, 0], zn[:, 1] * ell, zn[:, 2] * vel, zn[:, 3] * vel], axis=-1)
     returned = (info.status == Status.BUDGET) | (info.status == Status.INVALID)
@@ -1258,7 +1270,7 @@ def _search_flat(model: FreeMassDrill, z, budget: int, retry: tuple):
     m = _squeeze_buffer(retry, zf.shape[0])
     pinch, ok = _pinches(k, c, squeeze, zd[:, 3], p0, m, model.pinch_rule, search=True)
     c = c._replace(done=c.done & ok)
-    zn, info = _output(model, k, zf, zd, c, valid, carry, pinch, batch)
+    zn, info = _output(model, k, zf, zd, c, valid, carry, pinch, batch, _opaque_one(c.iters))
     return zn, info, _Record(valid, carry, squeeze, kind0, c.outcome, c.hits, c.s, c.done)
 
 

@@ -21,7 +21,13 @@ def _population(model, n):
     """Attractor-region flights, and states of long orbits (rests, carries, pinches,
     landings) spread through the batch."""
     z = np.array(attractor_region_states(n, seed=3, model=model))
-    rare = orbit_states(model, 16, 1500, keep=8)
+    # The orbits are chaotic: which of their states go on to rest, pinch or land moves
+    # with any change of rounding, so take those first (from the last 32 states of each
+    # orbit) and fill up with the others.
+    rare = orbit_states(model, 16, 1500, keep=32)
+    info = jax.jit(vj.impact_map)(model, jnp.asarray(rare))[1]
+    plain = (np.asarray(info.status) == vj.Status.OK) & ~np.isfinite(np.asarray(info.rest_time))
+    rare = rare[np.argsort(plain, kind="stable")[:128]]
     idx = np.random.default_rng(0).choice(n, rare.shape[0], replace=False)
     z[idx] = rare
     return z

@@ -198,17 +198,48 @@ def materialize(fn, args, one):
 
     XLA's CPU fusion recomputes an elementwise producer inside every consumer
     fusion, and `lax.optimization_barrier` is expanded away before fusion on CPU.
-    A while loop whose trip count (``one``, a traced int equal to 1) is unknown to
-    the compiler keeps the result in its own buffers, so an expensive value that
-    feeds many loop-carried outputs (a step, its sines) is evaluated once.
+    A conditional whose predicate (``one > 0``, ``one`` a traced int equal to 1) is
+    unknown to the compiler keeps its branch's results in their own buffers, so an
+    expensive value that feeds many loop-carried outputs (a step, its sines) is
+    evaluated once. (A one-trip while loop does the same, but copies its operands into
+    the loop's state and its initial zeros into the result buffers, where the branch
+    reads its operands in place: the map's flight loop runs ~20 % faster.)
+
+    Under ``jax.vmap`` a conditional with a mapped predicate becomes a select of both
+    branches, which the compiler fuses again; a custom batching rule keeps the stage
+    (one conditional over the vmapped ``fn``, its predicate reduced over the mapped
+    axis), at every level of nested vmaps. Forward-mode differentiable (as a while loop
+    is), not reverse.
     """
-    zeros = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, *args))
+    args = tuple(args)
+    # (custom_vmap functions take no tracers from outside: the ones ``fn`` closes over,
+    # the model's constants, become arguments)
+    fn, consts = jax.closure_convert(fn, *args)
+    return _stage(fn, one, args, tuple(consts))
 
-    def body(c):
-        i, a, _ = c
-        return i + 1, a, fn(*a)
 
-    return lax.while_loop(lambda c: c[0] < one, body, (jnp.zeros((), one.dtype), args, zeros))[2]
+def _stage(fn, one, args, consts):
+    """`materialize` of ``fn(*args, *consts)``, ``fn`` closing over no tracers."""
+    def zeros(*a):
+        return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, *a))
+
+    @jax.custom_batching.custom_vmap
+    def stage(one, args, consts):
+        return lax.cond(one > 0, fn, zeros, *args, *consts)
+
+    @stage.def_vmap
+    def _batched(axis_size, in_batched, one, args, consts):
+        one_mapped, args_mapped, consts_mapped = in_batched
+        one = jnp.min(one) if one_mapped else one  # 1 in every lane
+        mapped = tuple(args_mapped) + tuple(consts_mapped)
+        if not any(jax.tree_util.tree_leaves(mapped)):
+            out = _stage(fn, one, args, consts)
+            return out, jax.tree_util.tree_map(lambda _: False, out)
+        axes = jax.tree_util.tree_map(lambda b: 0 if b else None, mapped)
+        out = _stage(jax.vmap(fn, in_axes=axes), one, tuple(args) + tuple(consts), ())
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return stage(one, args, consts)
 
 
 def parabola_cosine(s, c0, c1, c2, amp, phi):

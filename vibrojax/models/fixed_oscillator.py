@@ -245,7 +245,7 @@ class _Start(NamedTuple):
 
 
 def _opaque_one(x):
-    """The int 1 computed from data (as in free_mass: keeps `materialize` loops alive)."""
+    """The int 1 computed from data (as in free_mass: keeps `materialize`'s stages apart)."""
     x0 = x.reshape(-1)[0]
     if jnp.issubdtype(x0.dtype, jnp.integer):
         return 1 + jnp.minimum(x0, 0).astype(jnp.int32)

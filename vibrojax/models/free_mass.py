@@ -35,6 +35,7 @@ from ..events import (
     safe_step,
     shift_trig,
     taylor_shift,
+    trig,
 )
 
 __all__ = [
@@ -469,7 +470,7 @@ def _opaque_one(x):
 
     From a float: 1 + min(isnan(x0), 0); from a non-negative int (an iteration count):
     1 + min(x0, 0). (isnan of an int folds to a constant, which would let XLA remove
-    the one-trip loops and fuse again.)
+    the conditionals and fuse again.)
     """
     x0 = x.reshape(-1)[0]
     if jnp.issubdtype(x0.dtype, jnp.integer):
@@ -552,7 +553,7 @@ def _start_state(k: _Consts, z, cph, sph) -> _Start:
 
 def start_legs(k: _Consts, z):
     one = _opaque_one(z)
-    cph, sph = materialize(lambda p: (jnp.cos(p), jnp.sin(p)), (jnp.mod(z[..., 0], TWO_PI),), one)
+    cph, sph = _cos_sin(jnp.mod(z[..., 0], TWO_PI), one)
     st = _start_state(k, z, cph, sph)
     ph, U, Vy, p, r, carry, squeeze, resting = st.ph, st.U, st.Vy, st.p, st.r, st.carry, \
         st.squeeze, st.resting
@@ -577,6 +578,15 @@ def start_legs(k: _Consts, z):
         iters=jnp.zeros(ph.shape, jnp.int32))
     zc = jnp.stack([z[..., 0], st.X, st.Vx, Vy], axis=-1)
     return c, valid, carry, squeeze, p, zc
+
+
+def _mod_2pi(x):
+    """``jnp.mod(x, TWO_PI)``, bit for bit, without its library call (a scalar ``fmod``
+    per element on CPU, ~13 ns in float64) for 0 ≤ x < 4π, where the loops' phases
+    ``φ + h`` lie: x itself below 2π, else x − 2π, which is exact there (Sterbenz)."""
+    low = (x >= 0) & (x < TWO_PI)
+    mid = (x >= TWO_PI) & (x < 2.0 * TWO_PI)
+    return jnp.where(low, x, jnp.where(mid, x - TWO_PI, jnp.mod(jnp.where(low | mid, 0.0, x), TWO_PI)))
 
 
 def _iterate(k: _Consts, c: _Carry, cap=None) -> _Carry:
@@ -609,7 +619,7 @@ def _iterate(k: _Consts, c: _Carry, cap=None) -> _Carry:
     g0, g1, cph, sph = materialize(
         taylor_shift, (c.g0, c.g1, c2, amp, c.cph, c.sph, h, materialize(shift_trig, (h,), one)),
         one)
-    ph = jnp.mod(c.ph + h, TWO_PI)
+    ph = _mod_2pi(c.ph + h)
     s = c.s + h
     rem = c.rem - h
     tail_step = forced & (c.s > 0)  # a Zeno tail (the ball still bouncing), not a first step
@@ -711,7 +721,7 @@ def _flight_iterate(k: _Consts, f: _Flight, cap) -> _Flight:
     close, w = materialize(lambda *a: _rest_test(k, *a), (g0, g1, f.vin, cph, sph, bounce), one)
     hop = bounce & ~close
     new = _Flight(g0=g0, g1=jnp.where(hop, g1 - f.vin - w, g1), cph=cph, sph=sph,
-                  ph=jnp.mod(f.ph + h, TWO_PI), s=f.s + h,
+                  ph=_mod_2pi(f.ph + h), s=f.s + h,
                   rem=jnp.where(hop, 2.0 * w / k.eps_g, f.rem - h), vin=jnp.where(hop, w, f.vin),
                   zeno=jnp.zeros_like(f.zeno), hits=f.hits + hop.astype(jnp.int32), done=found, park=close,
                   iters=f.iters + 1)
@@ -793,14 +803,17 @@ def _from_flight(k: _Consts, c: _Carry, f: _Flight, fly) -> _Carry:
 
 
 def _cos_sin(x, once=None):
-    """(cos x, sin x); with ``once`` (`_opaque_one`) computed once into buffers
-    (`materialize`): XLA's CPU fusion otherwise evaluates them, scalar library calls in
-    float64, again in each output fusion of the finish that uses them. The same calls,
-    so the same values; the replay, which reverse mode differentiates, passes no ``once``
-    (``materialize`` is a while loop)."""
+    """(cos x, sin x). With ``once`` (`_opaque_one`), the root finder's path: from the
+    vectorizable polynomial `events.trig` (XLA's float64 cos and sin are scalar library
+    calls on CPU, ~6x its cost), computed once into buffers (`materialize`), since XLA's
+    CPU fusion would evaluate them again in each output fusion of the finish that uses
+    them. The start, the finish and the map's next start all take them from here, so a
+    landing state's gap X − A cos φ is as exact as before. Without ``once`` (the replay,
+    whose primal values are never returned: only its derivatives are used) XLA's cos and
+    sin, as in the replay's other formulas."""
     if once is None:
         return jnp.cos(x), jnp.sin(x)
-    return materialize(lambda p: (jnp.cos(p), jnp.sin(p)), (x,), once)
+    return materialize(lambda p: trig(p)[1::-1], (x,), once)
 
 
 def _finish(k: _Consts, z, c: _Carry, valid, carry, pinch, once=None):

@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ import vibrojax as vj
 from vibrojax import drill_analysis as da
 from vibrojax.boxes import BoxGrid, BoxSet, MonteCarlo
 from vibrojax.io import load_boxes, load_header, load_transfer, save_boxes, save_transfer
+from vibrojax.transient import seed_like_states
 
 DEPTH = 16
 POINTS = MonteCarlo(16)
@@ -36,22 +38,34 @@ def drill():
     return {"model": model, "f": f, "boxes": boxes, "T": T, "orbit": orbit}
 
 
-def test_covering_contains_the_orbit_after_its_transient(drill):
-    # the seed's orbit: some hundreds to thousands of bouncing impacts (the length of the
-    # chaotic transient depends on rounding: 0.1-2 s), then the ball lies still and the
-    # oscillator hops; 100 impacts are dropped as the transient into A_Q
-    orbit, boxes = drill["orbit"], drill["boxes"]
-    states = orbit.states[100:]
-    hopping = np.isin(orbit.status[99:], [int(vj.Status.LANDED)])
-    assert len(states) > 200 and hopping.sum() > 5  # (342 states to 3 s measured last)
-    inside = boxes.contains(states)
+def test_covering_contains_the_orbits_after_their_transient(drill):
+    # Orbits of the seed's kind: some hundreds to thousands of bouncing impacts, then the
+    # ball lies still and the oscillator hops. The transient is chaotic: its length and the
+    # few boxes one orbit visits move with any change of rounding (0.1-2 s for the seed's
+    # own orbit), so the fraction
+    # outside is taken over an ensemble: 64 orbits, 100 impacts dropped as the transient
+    # into A_Q, the next 1400 kept where they lie in Q.
+    model, boxes = drill["model"], drill["boxes"]
+    f = jax.jit(vj.impact_map)
+    z = jnp.asarray(seed_like_states(64, seed=5, model=model))
+    states, landed = [], []
+    for i in range(1500):
+        z, info = f(model, z)
+        if i >= 100:
+            states.append(np.asarray(z))
+            landed.append(np.asarray(info.status) == int(vj.Status.LANDED))
+    states, landed = np.concatenate(states), np.concatenate(landed)
+    lo, hi = np.array(da.EXAMPLE_DOMAIN["lower"]), np.array(da.EXAMPLE_DOMAIN["upper"])
+    in_q = np.all((states[:, 1:] >= lo) & (states[:, 1:] < hi), axis=1)
+    assert in_q.mean() > 0.9 and landed.sum() > 1000  # bouncing and hopping states both
+    inside = boxes.contains(states[in_q])
     # Not all: the selection keeps a box only if an image of one of the (16) random test
     # points of the boxes around it lands there, and boxes that the natural measure
-    # hardly visits can be missed. Here 8 of 1800 states (0.4 %, ordinary impacts in
-    # such boxes) fall outside; 13 of 6356 (0.2 %) at depth 18 with 32 points per box
-    # (experiments/attractor.py). Hence at most 1 %.
+    # hardly visits can be missed (0.2-0.4 % of single orbits' states measured before,
+    # ordinary impacts in such boxes). Hence at most 1 %.
     missed = int((~inside).sum())
-    assert missed <= 0.01 * len(states), f"{missed} of {len(states)} orbit states outside"
+    assert missed <= 0.01 * inside.size, f"{missed} of {inside.size} orbit states outside"
+    assert not inside[landed[in_q]].size or inside[landed[in_q]].mean() > 0.99
     assert len(boxes) < 0.5 * 2**DEPTH
 
 

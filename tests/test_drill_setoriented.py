@@ -42,9 +42,8 @@ def test_covering_contains_the_orbits_after_their_transient(drill):
     # Orbits of the seed's kind: some hundreds to thousands of bouncing impacts, then the
     # ball lies still and the oscillator hops. The transient is chaotic: its length and the
     # few boxes one orbit visits move with any change of rounding (0.1-2 s for the seed's
-    # own orbit), so the fraction
-    # outside is taken over an ensemble: 64 orbits, 100 impacts dropped as the transient
-    # into A_Q, the next 1400 kept where they lie in Q.
+    # own orbit), so the fraction outside is taken over an ensemble: 64 orbits, 100
+    # impacts dropped as the transient into A_Q, the next 1400 kept where they lie in Q.
     model, boxes = drill["model"], drill["boxes"]
     f = jax.jit(vj.impact_map)
     z = jnp.asarray(seed_like_states(64, seed=5, model=model))

@@ -1,11 +1,13 @@
 """The certified root finder never skips a root (vibrojax.events)."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax import lax
 
-from vibrojax.events import contact_step, first_positive_root, safe_step, taylor_shift
+from vibrojax.events import contact_step, first_positive_root, materialize, safe_step, taylor_shift
+from vibrojax.models.free_mass import TWO_PI, _mod_2pi
 
 
 def _walk(g0, g1, c2, amp, phi, n=400, tmax=60.0):
@@ -147,3 +149,66 @@ def test_trig_against_mpmath(dtype, ulps):
                         for v in h])
     scale = np.where(h < 0.25, np.abs(ref), h)
     assert np.max(np.abs(smx - ref) / scale) <= 8 * eps
+
+
+def _stage_fn(scale):
+    # a stage with several outputs that closes over a traced value (as the map's stages
+    # close over the model's constants)
+    return lambda x, y: (jnp.sin(x) * scale + y, x * y - scale)
+
+
+def test_materialize_is_fn_also_under_vmap():
+    """`materialize` returns fn(*args) bit for bit: plain, under jit, and under vmap with
+    mapped and unmapped arguments, a mapped closed-over value and nested vmaps (its
+    custom batching rule), and it differentiates in forward mode."""
+    x = jnp.linspace(-3.0, 3.0, 24).reshape(4, 6)
+    y = jnp.cos(x) + 0.5
+    one = jnp.asarray(1, jnp.int32)
+
+    def staged(x, y, scale):
+        return materialize(_stage_fn(scale), (x, y), one + 0 * x.reshape(-1)[0].astype(jnp.int32))
+
+    def same(a, b):
+        for p, q in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            assert p.shape == q.shape
+            np.testing.assert_array_equal(np.asarray(p), np.asarray(q))
+
+    scale = jnp.asarray(1.5)
+    same(jax.jit(staged)(x, y, scale), jax.jit(_stage_fn(scale))(x, y))
+    scales = jnp.linspace(0.5, 2.0, 4)
+    want = jax.jit(jax.vmap(lambda a, b, s: _stage_fn(s)(a, b)))(x, y, scales)
+    same(jax.jit(jax.vmap(staged))(x, y, scales), want)
+    # one argument unmapped, the closed-over value unmapped
+    want = jax.jit(jax.vmap(_stage_fn(scale), in_axes=(0, None)))(x, y[0])
+    same(jax.jit(jax.vmap(staged, in_axes=(0, None, None)))(x, y[0], scale), want)
+    # nested vmaps
+    inner = jax.vmap(staged, in_axes=(0, 0, None))
+    want = jax.jit(jax.vmap(jax.vmap(lambda a, b, s: _stage_fn(s)(a, b), in_axes=(0, 0, None))))(
+        x, y, scales)
+    same(jax.jit(jax.vmap(inner))(x, y, scales), want)
+    # forward mode (the root finder is never differentiated in reverse)
+    t_got = jax.jvp(lambda a: staged(a, y, scale), (x,), (jnp.ones_like(x),))[1]
+    t_want = jax.jvp(lambda a: _stage_fn(scale)(a, y), (x,), (jnp.ones_like(x),))[1]
+    for p, q in zip(t_got, t_want):
+        np.testing.assert_allclose(np.asarray(p), np.asarray(q), rtol=1e-15, atol=0)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_mod_2pi_is_jnp_mod_bit_for_bit(dtype):
+    """The loops' phase wrap (free_mass._mod_2pi) gives jnp.mod's bits everywhere: at
+    the edges 0, 2π, 4π, below 0, far above, at ±inf and NaN."""
+    two_pi = np.asarray(TWO_PI, dtype)
+    edges = [0.0, -0.0, 1e-300, np.nextafter(two_pi, 0), two_pi, np.nextafter(two_pi, 10),
+             2 * two_pi, np.nextafter(2 * two_pi, 0), np.nextafter(2 * two_pi, 100), 3 * two_pi,
+             0.5 * two_pi, 1e6, -1.0, -1e-8, -7.0, np.inf, -np.inf, np.nan]
+    rng = np.random.default_rng(1)
+    x = np.concatenate([np.asarray(edges, dtype), rng.uniform(0, 5 * float(two_pi), 4096).astype(dtype),
+                        (rng.uniform(0, 2 * float(two_pi), 512) + rng.uniform(0, 1, 512)).astype(dtype)])
+    got = np.asarray(jax.jit(_mod_2pi)(jnp.asarray(x, dtype)))
+    want = np.asarray(jax.jit(lambda v: jnp.mod(v, TWO_PI))(jnp.asarray(x, dtype)))
+    assert got.dtype == want.dtype == dtype
+    bits = np.uint64 if dtype == jnp.float64 else np.uint32
+    fin = np.isfinite(want)
+    np.testing.assert_array_equal(got.view(bits)[fin], want.view(bits)[fin])
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+

@@ -51,7 +51,7 @@ GRAZE_FACTOR = 8.0
 SQUEEZE_ITERS = 256
 SQUEEZE_HEIGHT = 1e-8
 BUDGET = 8
-RETRY = ((16, 1 / 8), (64, 1 / 64), (2048, 1 / 1024))
+RETRY = ((4, 1 / 8), (12, 1 / 32), (64, 1 / 128), (2048, 1 / 1024))
 MAX_ITERS = BUDGET + sum(extra for extra, _ in RETRY)
 
 # Leg, LegEnd and Status codes (vibrojax.models.free_mass)

@@ -1056,7 +1056,12 @@ def _pinches(k: _Consts, c: _Carry, squeeze, vy0, p0, m: int, rule: str = "seque
     return _LanePinch(v_f, q_f, imp, eng, hits, sep, jnp.where(squeeze, 0.0, lam)), ok
 
 
-DEFAULT_RETRY = ((16, 1 / 8), (64, 1 / 64), (2048, 1 / 1024))
+#: The retry tiers: (extra iterations, buffer fraction). Each gathered buffer runs until
+#: its slowest lane is done, so short first tiers hand the few long lanes on to smaller
+#: buffers early: (4, 12, 64, 2048) in buffers of 1/8 ... 1/1024 ran 5-21 % faster than
+#: (16, 64, 2048) in 1/8, 1/64, 1/1024, with the same 2136 iterations in all and every
+#: result bit for bit the same (benchmarks/bench.py's states, μ = 200 and 2).
+DEFAULT_RETRY = ((4, 1 / 8), (12, 1 / 32), (64, 1 / 128), (2048, 1 / 1024))
 
 
 def _buffer(n: int, frac: float) -> int:

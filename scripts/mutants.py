@@ -252,6 +252,11 @@ MUTANTS: tuple[Mutant, ...] = (
            "root finder's curvature bound drops the cosine's A: steps may skip a first root",
            "vibrojax/events.py", "lip = 2.0 * jnp.abs(c2) + amp", "lip = 2.0 * jnp.abs(c2)",
            ("tests/test_events.py::test_never_skips_a_root_random_gaps",)),
+    Mutant("first-root-linear-denominator",
+           "first_positive_root's linear case (e2 = 0) divides by e1 instead of −e1: a "
+           "negative step",
+           "vibrojax/events.py", "jnp.where(e1 < 0, -e1, 1.0)", "jnp.where(e1 < 0, e1, 1.0)",
+           ("tests/test_events.py::test_first_positive_root_is_the_branchwise_quotient",)),
     Mutant("ulam-momentum-residual-sign",
            "drilling_rates: the Ulam momentum residual E[P_out] − E[P_in] taken with its sign "
            "flipped",

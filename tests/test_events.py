@@ -1,5 +1,7 @@
 """The certified root finder never skips a root (vibrojax.events)."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,6 +38,53 @@ def test_first_positive_root_cases():
                                        jnp.array([-1.0, 0.0, 0.0, 2.0, 2.0, 2.0])))
     np.testing.assert_allclose(r[:5], [1.0, 1 / 3, np.inf, 0.0, 0.5])
     assert r[5] == np.inf
+
+
+def _first_root_branchwise(e0, e1, e2):
+    """The first positive root of e0 + e1 t + e2 t², case by case in Python floats (the
+    same stable forms, but only the case's own quotient is computed)."""
+    disc = e1 * e1 - 4.0 * e2 * e0
+    sq = math.sqrt(max(disc, 0.0))
+    if e2 < 0:
+        r = (e1 + sq) / (-2.0 * e2) if e1 >= 0 else (0.0 if sq - e1 <= 0 else 2.0 * e0 / (sq - e1))
+    elif e2 > 0:
+        r = 2.0 * e0 / (sq - e1) if (e1 < 0 and disc >= 0 and sq - e1 > 0) else math.inf
+    else:
+        r = e0 / -e1 if e1 < 0 else math.inf
+    return max(r, 0.0)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_first_positive_root_is_the_branchwise_quotient(dtype):
+    """Every case of the selected-then-divided quotient against the case-by-case form, over
+    signs, zeros and magnitudes from 1e-12 to 1e6: the same root to a few ulp (the
+    discriminant may be contracted into a fused multiply-add), the same infinities and
+    zeros; and each finite root is a root."""
+    rng = np.random.default_rng(7)
+    n = 20000
+    mag = lambda: rng.choice([0.0, 1e-12, 1e-6, 1e-3, 1.0, 1e3, 1e6], n)
+    e0 = np.abs(rng.standard_normal(n)) * mag()
+    e1 = rng.standard_normal(n) * mag()
+    e2 = rng.standard_normal(n) * mag()
+    e0, e1, e2 = (np.asarray(v, dtype).astype(np.float64) for v in (e0, e1, e2))
+    got = np.asarray(first_positive_root(*(jnp.asarray(v, dtype) for v in (e0, e1, e2))),
+                     np.float64)
+    want = np.array([_first_root_branchwise(*v) for v in zip(e0, e1, e2)])
+    np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
+    np.testing.assert_array_equal(got == 0, want == 0)
+    fin = np.isfinite(want) & (want > 0)
+    assert fin.sum() > n // 3
+    eps = float(jnp.finfo(dtype).eps)
+    # the same root up to the discriminant's rounding (its relative error, amplified by
+    # cancellation in e1² − 4 e2 e0, is at most eps·(e1² + 4|e2 e0|)/disc)
+    disc = e1 * e1 - 4.0 * e2 * e0
+    amp = (e1 * e1 + 4.0 * np.abs(e2 * e0)) / np.maximum(np.abs(disc), 1e-300)
+    tol = 8 * eps * (1.0 + np.minimum(amp, 1e6))
+    np.testing.assert_array_less(np.abs(got - want)[fin], (tol * want)[fin] + 1e-300)
+    r = want[fin]
+    resid = e0[fin] + e1[fin] * r + e2[fin] * r * r
+    scale = e0[fin] + np.abs(e1[fin] * r) + np.abs(e2[fin]) * r * r
+    assert np.all(np.abs(resid) <= 1e-6 * scale)
 
 
 def test_never_skips_a_root_random_gaps():

@@ -7,6 +7,8 @@ cores; left out without numba), ``impact_map`` on the batch in float64, ``jax.vm
 over single states, the batch in float32, each on one JAX device, then the batch in
 float64 and float32 sharded over all the process's CPU devices (one per core by default:
 ``--cpu-devices``, `vibrojax.distributed.use_cores`), each with its ratios and accuracy;
+then the batched design's ceiling (`bench_ceiling`: the flight loop alone, and the bare
+certified step for the scalar loop's mean iteration count, on one device and on all);
 then the transition-matrix pipeline (on all devices, as the engine runs) against the bare
 map on its own test points (results/bench/speed.{md,json}).
 
@@ -47,13 +49,14 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from vibrojax import Map, distributed, maps
 from vibrojax.drill_analysis import attractor_region_states, box_map
 from vibrojax.internal import flight_legs, legs, map_constants, run_legs, start_legs
-from vibrojax.models.free_mass import DEFAULT_RETRY, FreeMassDrill, Status, impact_map
+from vibrojax.models.free_mass import CHUNK, DEFAULT_RETRY, FreeMassDrill, Status, impact_map
 
 
 def _time(fn, *args, repeats=3):
@@ -175,6 +178,81 @@ def bench_speed(n: int = 2**20, repeats: int = 3) -> list[dict]:
         r["vs_scalar"] = r["maps_per_s"] / base if base else None
         r["vs_batched"] = r["maps_per_s"] / b64
     return rows
+
+
+CEILING_HEADER = ("| what runs (float64, the speed table's states) | devices | Mmaps/s | "
+                  "× scalar loop | × impact_map on as many devices |\n|---|---|---|---|---|")
+
+
+def bench_ceiling(speed: list[dict], n: int = 2**20, repeats: int = 3) -> list[dict]:
+    """What the batched design can reach at most, beside the speed table's rows: the lean
+    flight loop alone at the default budget (no start cases, general pass, retry tiers,
+    pinches or finish), and the bare certified step (`events.safe_step`, `shift_trig`,
+    `taylor_shift` and the phase wrap, staged as the map stages them, without the
+    convergence tests, bounces, rest test or masks) for the scalar loop's mean iteration
+    count on every lane, on one device and over all of them. A map that did nothing but
+    its certified steps could be no faster than the second."""
+    from vibrojax import events
+
+    model = FreeMassDrill()
+    z64 = jnp.asarray(attractor_region_states(n))
+    k = map_constants(model, z64.dtype)
+    ell, _, vel = model.scales()
+    scalar = next((r for r in speed if r["implementation"].startswith("scalar")), None)
+    iters = round(scalar["mean_iterations"] if scalar else 7.0)
+    c2, amp = k.c2[0], k.amp[0]  # the flight leg's
+
+    def start(z):
+        zd = jnp.stack([z[:, 0], z[:, 1] / ell, z[:, 2] / vel, z[:, 3] / vel], axis=-1)
+        return start_legs(k, zd)[0]
+
+    def flight(z):
+        c = flight_legs(k, start(z), 8, 8)
+        return c.g0, c.g1, c.s
+
+    def bare(z):
+        c = start(z)
+
+        def step(i, st):
+            g0, g1, cph, sph, ph = st
+            one = 1 + jnp.minimum(i, 0)  # 1, opaque to the compiler (events.materialize)
+            h = events.materialize(events.safe_step, (g0, g1, c2, amp, cph, sph), one)
+            trig = events.materialize(events.shift_trig, (h,), one)
+            g0, g1, cph, sph = events.materialize(
+                events.taylor_shift, (g0, g1, c2, amp, cph, sph, h, trig), one)
+            ph = ph + h
+            return g0, g1, cph, sph, jnp.where(ph >= 2 * np.pi, ph - 2 * np.pi, ph)
+
+        return lax.fori_loop(0, iters, step, (c.g0, c.g1, c.cph, c.sph, c.ph))[:3]
+
+    def chunked(fn):  # as impact_map runs a batch: chunks of CHUNK lanes, one after another
+        return lambda z: lax.map(fn, z.reshape(-1, CHUNK, 4))
+
+    devices = jax.local_devices()
+    mesh = Mesh(np.array(devices), ("d",))
+    rows = []
+    for nd in sorted({1, len(devices)}):
+        if nd == 1:
+            wrap, z = jax.jit, z64
+        else:
+            wrap = lambda f: jax.jit(jax.shard_map(f, mesh=mesh, in_specs=P("d"), out_specs=P("d"),
+                                                   check_vma=False))
+            z = jax.device_put(z64, NamedSharding(mesh, P("d")))
+        full = next(r for r in speed if r["implementation"].endswith(
+            "batch, float64" if nd == 1 else f"float64, {nd} CPU devices (shard_map)"))
+        for name, fn in (("flight loop alone, budget 8", flight),
+                         (f"bare certified step × {iters}, nothing else", bare)):
+            dt = _time(wrap(chunked(fn)), z, repeats=repeats)
+            rows.append({"what": name, "devices": nd, "maps_per_s": n / dt,
+                         "vs_scalar": n / dt / scalar["maps_per_s"] if scalar else None,
+                         "vs_impact_map": n / dt / full["maps_per_s"]})
+    return rows
+
+
+def _fmt_ceiling(r):
+    vs = f"{r['vs_scalar']:.2f}" if r.get("vs_scalar") else "–"
+    return (f"| {r['what']} | {r['devices']} | {r['maps_per_s'] / 1e6:.3f} | {vs} | "
+            f"{r['vs_impact_map']:.2f} |")
 
 
 def _timed(fn):
@@ -340,6 +418,10 @@ def main(argv=None):
     speed = bench_speed(args.n)
     for r in speed:
         print(_fmt_speed(r), flush=True)
+    ceiling = bench_ceiling(speed, args.n)
+    print(f"\nthe batched design's ceiling (bench_ceiling), same run and states:\n{CEILING_HEADER}")
+    for r in ceiling:
+        print(_fmt_ceiling(r), flush=True)
     pipe = None
     if not args.skip_pipeline:
         pipe = _pipeline()
@@ -348,10 +430,13 @@ def main(argv=None):
               f"(bare map on the same test points {pipe['map_points_per_s'] / 1e6:.3f} M/s: "
               f"pipeline / map = {pipe['ratio']:.2f})")
     with open(f"{args.out}/speed.json", "w") as fh:
-        json.dump({"machine": machine, "speed": speed, "pipeline": pipe}, fh, indent=1)
+        json.dump({"machine": machine, "speed": speed, "ceiling": ceiling, "pipeline": pipe}, fh,
+                  indent=1)
     with open(f"{args.out}/speed.md", "w") as fh:
         fh.write(f"machine: {machine}, {args.n} states\n\n{SPEED_HEADER}\n"
                  + "\n".join(_fmt_speed(r) for r in speed) + "\n")
+        fh.write(f"\nthe batched design's ceiling:\n\n{CEILING_HEADER}\n"
+                 + "\n".join(_fmt_ceiling(r) for r in ceiling) + "\n")
         if pipe:
             fh.write(f"\npipeline: {pipe['pipeline_points_per_s'] / 1e6:.3f} M test points/s, "
                      f"bare map on the same points {pipe['map_points_per_s'] / 1e6:.3f} M/s, "

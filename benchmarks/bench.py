@@ -194,6 +194,11 @@ def bench_ceiling(speed: list[dict], n: int = 2**20, repeats: int = 3) -> list[d
     its certified steps could be no faster than the second."""
     from vibrojax import events
 
+    devices = jax.local_devices()
+    n = n // (CHUNK * len(devices)) * CHUNK * len(devices)  # whole chunks on every device
+    if n == 0:
+        print(f"(no ceiling rows: fewer states than {CHUNK} per device)")
+        return []
     model = FreeMassDrill()
     z64 = jnp.asarray(attractor_region_states(n))
     k = map_constants(model, z64.dtype)
@@ -228,7 +233,6 @@ def bench_ceiling(speed: list[dict], n: int = 2**20, repeats: int = 3) -> list[d
     def chunked(fn):  # as impact_map runs a batch: chunks of CHUNK lanes, one after another
         return lambda z: lax.map(fn, z.reshape(-1, CHUNK, 4))
 
-    devices = jax.local_devices()
     mesh = Mesh(np.array(devices), ("d",))
     rows = []
     for nd in sorted({1, len(devices)}):

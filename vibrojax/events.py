@@ -61,21 +61,14 @@ def first_positive_root(e0, e1, e2):
     inf = jnp.asarray(jnp.inf, dtype=jnp.result_type(e0))
     disc = e1 * e1 - 4.0 * e2 * e0
     sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    # Every case is one quotient: its numerator and denominator are selected first and
-    # divided once (a vector evaluates every case for every lane, and a division costs
-    # as much as the rest of this function; the quotient's bits are the same).
-    d_small = jnp.where(sq - e1 > 0, sq - e1, 1.0)  # the smaller root's 2 e0 / (sq − e1)
-    # e2 < 0: one positive root (e0 > 0), stable form depending on sign(e1);
-    # e2 > 0: real positive roots only if e1 < 0 and disc ≥ 0, the smaller one;
+    # e2 < 0: one positive root (e0 > 0), stable form depending on sign(e1).
+    r_neg = jnp.where(e1 >= 0, (e1 + sq) / jnp.where(e2 < 0, -2.0 * e2, 1.0),
+                      2.0 * e0 / jnp.where(sq - e1 > 0, sq - e1, 1.0))
+    r_neg = jnp.where((e1 < 0) & (sq - e1 <= 0), 0.0, r_neg)
+    # e2 > 0: real positive roots only if e1 < 0 and disc ≥ 0; the smaller one.
+    r_pos = jnp.where((e1 < 0) & (disc >= 0), 2.0 * e0 / jnp.where(sq - e1 > 0, sq - e1, 1.0), inf)
     # e2 = 0: linear.
-    num = jnp.where(e2 < 0, jnp.where(e1 >= 0, e1 + sq, 2.0 * e0),
-                    jnp.where(e2 > 0, 2.0 * e0, e0))
-    den = jnp.where(e2 < 0, jnp.where(e1 >= 0, -2.0 * e2, d_small),
-                    jnp.where(e2 > 0, d_small, jnp.where(e1 < 0, -e1, 1.0)))
-    q = num / den
-    r_neg = jnp.where((e1 < 0) & (sq - e1 <= 0), 0.0, q)
-    r_pos = jnp.where((e1 < 0) & (disc >= 0), q, inf)
-    r_lin = jnp.where(e1 < 0, q, inf)
+    r_lin = jnp.where(e1 < 0, e0 / jnp.where(e1 < 0, -e1, 1.0), inf)
     r = jnp.where(e2 < 0, r_neg, jnp.where(e2 > 0, r_pos, r_lin))
     return jnp.maximum(r, 0.0)
 

@@ -43,6 +43,7 @@ import dataclasses
 import json
 import os
 import re
+import runpy
 import shutil
 import signal
 import subprocess
@@ -277,6 +278,21 @@ MUTANTS: tuple[Mutant, ...] = (
             "test_henon_lyapunov_spectrum_published_value_and_determinant_invariant"),)),
 )
 
+
+
+def _mutant_sets() -> tuple[Mutant, ...]:
+    """The mutants of ``scripts/mutant_sets/*.py``, one file a module under test: each
+    defines ``MUTANTS``, a list of dicts with the fields of :class:`Mutant`."""
+    out = []
+    for path in sorted((Path(__file__).resolve().parent / "mutant_sets").glob("*.py")):
+        defs = runpy.run_path(str(path))["MUTANTS"]
+        out += [Mutant(**{**d, "tests": tuple(d["tests"])}) for d in defs]
+    return tuple(out)
+
+
+MUTANTS += _mutant_sets()
+_names = [m.name for m in MUTANTS]
+assert len(set(_names)) == len(_names), "mutant names must be unique"
 
 # ------------------------------------------------------------------------------ harness
 def repo_files(root: Path) -> list[str]:

@@ -122,6 +122,7 @@ def test_outer_coverings_keep_every_orbit_point_to_depth_26(name):
             assert boxes.contains(orbit).all(), (mode, depth)
 
 
+@pytest.mark.slow
 def test_logistic_outer_covering_is_the_whole_interval():
     # r = 4: the relative attractor of [0, 1] is [0, 1]; |f''| = 8
     for mode in (Outer(curvature=8.0), Outer("interval")):
@@ -365,3 +366,100 @@ def test_attractor_of_a_slowly_mixing_cycle():
     assert att.tolist() == list(range(n))
     assert vj.attractors(T, 0.009) == []  # loses 1 % > 0.9 %
     np.testing.assert_allclose(vj.invariant_measure(T, att), 1.0 / n, rtol=1e-9)
+
+
+# --- the curvature bound of Outer(curvature=M), and the boxes the outer maps enclose -----
+
+
+def test_interpolation_error_is_the_multilinear_bound_by_hand():
+    # e_i = sum_j M_ij h_j^2 / 8, h_j = w_j / (k - 1) the lattice cell widths
+    M = [[2.0, 0.5], [0.25, 3.0]]
+    w = np.array([0.2, 0.05])
+    e2 = Outer(curvature=M).interpolation_error(w)
+    np.testing.assert_allclose(e2, [0.01 + 0.00015625, 0.00125 + 0.0009375], rtol=1e-14)
+    np.testing.assert_allclose(Outer(k=3, curvature=M).interpolation_error(w), e2 / 4,
+                               rtol=1e-14)  # cells of half the width
+    np.testing.assert_allclose(Outer(curvature=2.0).interpolation_error(w),
+                               [2 * 0.0425 / 8] * 2, rtol=1e-14)
+    np.testing.assert_array_equal(Outer().interpolation_error(w), [0.0, 0.0])
+
+
+def _sq_range(a, b, c):
+    """Exact range of (t - c)^2 over t in [a, b] (numpy rows)."""
+    lo2, hi2 = (a - c) ** 2, (b - c) ** 2
+    return np.where((a <= c) & (c <= b), 0.0, np.minimum(lo2, hi2)), np.maximum(lo2, hi2)
+
+
+@pytest.mark.parametrize("depth", [20, 21])
+def test_curvature_padding_is_tight_at_a_vertex_and_holds_the_exact_image(depth):
+    # f = (p0 + c0 (x - x0)^2 + c1 (y - y0)^2, p1 + b (x - x0)^2), M = [[2 c0, 2 c1], [2 b, 0]]
+    # exact. On the box centred at the vertex (x0, y0) the corner images all equal
+    # p + e and the image reaches down to p: the bound e_i = sum_j M_ij w_j^2 / 8 is attained,
+    # so a padding with the width of the wrong depth, half the width or M transposed loses
+    # cells, and a larger one gives more cells than the 31 x 5 counted here by hand.
+    grid = BoxGrid([0.0, 0.0], [1.0, 1.0])
+    w0, w1 = grid.width(depth)
+    c0, c1, b = 40 / w0, 20 * w0 / w1**2, 8 * w1 / w0**2  # e0 = (10 + 5) w0, e1 = 2 w1
+    x0, y0 = 0.5 + w0 / 2, 0.5 + w1 / 2
+    p0, p1 = 0.25 + w0 / 2, 0.25 + w1 / 2  # centres of cells
+
+    def f(z, xp=np):  # numpy for the reference, jax.numpy for the engine
+        return xp.stack([p0 + c0 * (z[..., 0] - x0) ** 2 + c1 * (z[..., 1] - y0) ** 2,
+                         p1 + b * (z[..., 0] - x0) ** 2], axis=-1)
+
+    M = [[2 * c0, 2 * c1], [2 * b, 0.0]]
+    mode = Outer(curvature=M)
+    e = np.array([c0 * w0**2 / 4 + c1 * w1**2 / 4, b * w0**2 / 4])
+    np.testing.assert_allclose(mode.interpolation_error(np.array([w0, w1])), e, rtol=1e-12)
+    np.testing.assert_allclose(e, [15 * w0, 2 * w1], rtol=1e-12)
+    off = np.array([(i, j) for i in range(-2, 3) for j in range(-2, 3)], float)
+    boxes = BoxSet(grid, depth, grid.key(np.array([x0, y0]) + off * [w0, w1], depth))
+    import jax.numpy as jnp
+
+    first, ext, out = box_map(lambda z: f(z, jnp), grid, mode).rects(boxes)
+    assert not out.any()
+    lo = grid.lower + first * [w0, w1]
+    hi = grid.lower + (first + ext) * [w0, w1]
+    a = boxes.centers() - boxes.radius
+    bb = a + [w0, w1]
+    # the exact image of each box lies in its rectangle
+    qx, Qx = _sq_range(a[:, 0], bb[:, 0], x0)
+    qy, Qy = _sq_range(a[:, 1], bb[:, 1], y0)
+    exact_lo = np.stack([p0 + c0 * qx + c1 * qy, p1 + b * qx], 1)
+    exact_hi = np.stack([p0 + c0 * Qx + c1 * Qy, p1 + b * Qx], 1)
+    assert np.all(lo <= exact_lo) and np.all(exact_hi <= hi)
+    # ... and the rectangle is no wider than the corner images padded by e (+ rounding)
+    corners = f(np.stack([np.stack([np.where(s, bb[:, 0], a[:, 0]), np.where(t, bb[:, 1], a[:, 1])],
+                                   -1) for s in (0, 1) for t in (0, 1)], 1))
+    cmin, cmax = corners.min(1), corners.max(1)
+    tol = 1e-6 * np.array([w0, w1])
+    assert np.all(first >= np.floor((cmin - e - tol) / [w0, w1]))
+    assert np.all(first + ext - 1 <= np.floor((cmax + e + tol) / [w0, w1]))
+    # the vertex box: corners at p + e, image [p, p + e]: exactly the cells of [p, p + 2e]
+    v = int(np.flatnonzero(np.all(off == 0, axis=1))[0])
+    np.testing.assert_allclose(cmin[v], [p0 + e[0], p1 + e[1]], rtol=1e-12)
+    np.testing.assert_array_equal(first[v], np.floor(np.array([p0, p1]) / [w0, w1]))
+    np.testing.assert_array_equal(ext[v], [31, 5])
+
+
+@pytest.mark.parametrize(
+    "mode", [Outer("interval"), Outer(curvature=0.0), Outer(k=3, curvature=0.0)])
+def test_rigorous_outer_maps_enclose_the_exact_box_of_a_steep_map(mode):
+    # f(x) = 0.5 + 1e6 (x - x0) at depth 40: one ulp of x is ~1e-10 of image, ~100 cells.
+    # The engine places a box as centre -+ radius, rounded inward about half the time; the
+    # rectangles of 796 of 1994 boxes missed part of the exact image until the bounds (and
+    # the lattice) were moved out by 8 eps (|lower| + |upper|). Exact: Fractions.
+    from fractions import Fraction as Fr
+
+    K, depth, x0 = 1e6, 40, 0.6180339887
+    grid = BoxGrid([0.1], [0.95])
+    W = (Fr(0.95) - Fr(0.1)) / (1 << depth)
+    j0 = int((Fr(x0) - Fr(0.1)) / W)
+    keys = np.unique(j0 + np.random.default_rng(0).integers(-300000, 300000, 600))
+    first, ext, _ = box_map(lambda z: 0.5 + K * (z - x0), grid, mode).rects(
+        BoxSet(grid, depth, keys))
+    for j, a, n in zip(keys, first[:, 0], ext[:, 0]):
+        e0 = Fr(0.1) + int(j) * W
+        lo, hi = Fr(0.5) + Fr(K) * (e0 - Fr(x0)), Fr(0.5) + Fr(K) * (e0 + W - Fr(x0))
+        c0 = Fr(0.1) + int(a) * W
+        assert c0 <= lo and hi <= c0 + int(n) * W, j

@@ -8,6 +8,7 @@ range of the Hénon map, and mpmath values of exp/log/... (the ulp assumption).
 
 import functools
 import zlib
+from fractions import Fraction
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +19,7 @@ from helpers import henon
 from jax import lax
 
 from vibrojax.interval import (
+    SQRT_ULPS,
     SUPPORTED_PRIMITIVES,
     TRANSCENDENTAL_ULPS,
     Interval,
@@ -596,3 +598,318 @@ def test_bad_shapes_raise():
         bound(np.zeros((4, 2), np.int32), np.zeros((4, 2), np.int32))
     with pytest.raises(ValueError, match="float arrays"):
         bound(ok.astype(np.float32), ok)
+
+
+# ---------------------------------------------------------------------------------------
+# Adversarial boxes: straddling or touching 0, degenerate, 1e-12 to 3 wide
+# ---------------------------------------------------------------------------------------
+
+
+def _quad(z):
+    return jnp.stack([z[0] ** 2 - z[1] * z[1], z[0] * z[1]])
+
+
+def _cubic(z):
+    x, y = z[0], z[1]
+    return jnp.stack([x**3 - 2.0 * x * y + 0.5, 0.25 * y**3 - x * x * y])
+
+
+def _roots_logs(z):
+    return jnp.stack([jnp.sqrt(jnp.abs(z[0])), jnp.log(z[1] ** 2 + 0.5)])
+
+
+def _divisions(z):
+    """By constants (XLA makes x / c into x * fl(1/c)), by boxes, and by boxes holding 0."""
+    x, y = z[0], z[1]
+    return jnp.stack(
+        [x / 3.0 - y / 49.0 + x / 7.0 / 11.0 + y / (x - 5.0), (x + 1.0) / (y * y + 0.25) + 1.0 / x]
+    )
+
+
+ADVERSARIAL = {
+    "henon": henon,
+    "quad": _quad,
+    "cubic": _cubic,
+    "roots_logs": _roots_logs,
+    "divisions": _divisions,
+}
+
+
+def adversarial_boxes(rng, n_boxes, n, dtype):
+    """Per coordinate one of: straddles 0, [0, w], [-w, 0], degenerate (some at +-0), or
+    centred in [-3, 3]; widths w = 10^U(-12, log10 3)."""
+    kind = rng.integers(0, 5, (n_boxes, n))
+    w = 10.0 ** rng.uniform(-12, np.log10(3), (n_boxes, n))
+    s = rng.uniform(0, 1, (n_boxes, n))
+    c = rng.uniform(-3, 3, (n_boxes, n))
+    c[::5] = 0.0
+    c[1::10] = -0.0
+    lo = np.select([kind == 0, kind == 1, kind == 2, kind == 3], [-s * w, 0 * w, -w, c], c - w / 2)
+    hi = np.select([kind == 0, kind == 1, kind == 2, kind == 3], [(1 - s) * w, w, 0 * w, c], c + w / 2)
+    lo, hi = lo.astype(dtype), hi.astype(dtype)
+    return lo, np.maximum(hi, lo)
+
+
+def adversarial_points(rng, lo, hi, n_pts):
+    """Points of each box: its 2^n corners (exactly lo or hi, never lo + 1 * (hi - lo), which
+    can round outside), the point nearest 0, -0.0 where the box holds 0, the neighbours of
+    the corners inside, then uniform points clipped into the box."""
+    n, dt = lo.shape[1], lo.dtype
+    bits = np.array(np.meshgrid(*[[0, 1]] * n, indexing="ij")).reshape(n, -1).T.astype(bool)
+    corners = np.where(bits[None], hi[:, None], lo[:, None])
+    zero = np.clip(np.zeros_like(lo), lo, hi)
+    mzero = np.where((lo <= 0) & (hi >= 0), -np.zeros_like(lo), zero)
+    inner = [np.nextafter(lo, np.asarray(np.inf, dt)), np.nextafter(hi, np.asarray(-np.inf, dt))]
+    special = np.concatenate([corners, np.stack([zero, mzero, *inner], axis=1)], axis=1)
+    u = rng.uniform(0, 1, (lo.shape[0], n_pts - special.shape[1], n))
+    lo64, hi64 = lo.astype(np.float64)[:, None], hi.astype(np.float64)[:, None]
+    uniform = (lo64 + u * (hi64 - lo64)).astype(dt)
+    pts = np.concatenate([special, uniform], axis=1)
+    return np.clip(pts, lo[:, None], hi[:, None])
+
+
+@functools.cache
+def _points_map(f):
+    return jax.jit(jax.vmap(jax.vmap(f)))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("name", list(ADVERSARIAL))
+def test_adversarial_boxes_hold_the_map_at_every_point(name, dtype):
+    f = ADVERSARIAL[name]
+    rng = np.random.default_rng(zlib.crc32(f"adv-{name}-{dtype.__name__}".encode()))
+    lo, hi = adversarial_boxes(rng, 300, 2, dtype)
+    pts = adversarial_points(rng, lo, hi, 4000)
+    assert np.all((pts >= lo[:, None]) & (pts <= hi[:, None]))
+    lo2, hi2 = (np.asarray(a) for a in jitted_bound(f, 2)(jnp.asarray(lo), jnp.asarray(hi)))
+    vals = np.asarray(_points_map(f)(jnp.asarray(pts)))
+    assert vals.dtype == dtype and lo2.dtype == dtype
+    inside = (vals >= lo2[:, None]) & (vals <= hi2[:, None])
+    bad = ~inside & ~np.isnan(vals)
+    if bad.any():
+        b, p, i = np.argwhere(bad)[0]
+        pytest.fail(
+            f"{bad.sum()} misses; box {lo[b]!r} .. {hi[b]!r}, point {pts[b, p]!r}: "
+            f"f_{i} = {vals[b, p, i]!r} outside [{lo2[b, i]!r}, {hi2[b, i]!r}]"
+        )
+    assert np.isfinite(lo2).mean() > 0.6 and np.isfinite(vals).mean() > 0.6  # not vacuous
+
+
+def _exact(x):
+    """The exact rational value of a float."""
+    return Fraction(float(x))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_reported_henon_corner_miss_is_a_point_outside_the_box(dtype):
+    """The reported one-ulp miss (0.3 x at the corner x = hi above the enclosure's upper
+    end) comes from a test point lo + 1 * (hi - lo), which rounds above hi: outside the box.
+    At the corner itself nothing is lost (the engine's box map: tests/test_boxmaps.py)."""
+    f = jax.jit(henon)
+    # the reported bounds as printed, and nearby upper bounds where the artefact shows
+    for x_hi in (1.42133556, {np.float64: 1.4213355558405998, np.float32: 1.4213355}[dtype]):
+        lo = np.array([[-4.2464585, 1.83357369]], dtype)
+        hi = np.array([[x_hi, 1.83357369]], dtype)
+        lo2, hi2 = (np.asarray(a)[0] for a in jitted_bound(henon, 2)(lo, hi))
+        at_corner = np.asarray(f(jnp.asarray(hi[0])))
+        assert np.all((lo2 <= at_corner) & (at_corner <= hi2))
+        exact = _exact(dtype(0.3)) * _exact(hi[0, 0])  # 0.3 x at the corner, 0.3 in the dtype
+        assert _exact(lo2[1]) <= exact <= _exact(hi2[1])
+        outside = lo + dtype(1.0) * (hi - lo)
+        assert outside[0, 0] > hi[0, 0]  # the "corner" lo + 1 * (hi - lo) is not in the box
+    assert np.asarray(f(jnp.asarray(outside[0])))[1] > hi2[1]  # hence the "miss"
+
+
+def _arith(z):
+    x, y = z[0], z[1]
+    return jnp.stack(
+        [x + 0.1, x - 3.7, x * 0.3, x / 49.0, x / 3.0, x / 0.1, x + y, x - y, x * y, x / y]
+    )
+
+
+_ARITH_EXACT = [
+    lambda x, y, c: x + c(0.1),
+    lambda x, y, c: x - c(3.7),
+    lambda x, y, c: x * c(0.3),
+    lambda x, y, c: x / c(49.0),
+    lambda x, y, c: x / c(3.0),
+    lambda x, y, c: x / c(0.1),
+    lambda x, y, c: x + y,
+    lambda x, y, c: x - y,
+    lambda x, y, c: x * y,
+    lambda x, y, c: x / y,
+]
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_point_boxes_hold_exact_arithmetic(dtype):
+    """+ - * / by constants and by boxes at point boxes hold the exact rational value (the
+    float inputs and the constants rounded to the dtype, as Fractions). One outward ulp
+    after u / c missed x / 49 at ~6 % of float64 points: XLA computes u * fl(1/c)."""
+    rng = np.random.default_rng(21)
+    m = 1000
+    mag = 10.0 ** rng.uniform(-15, 15, (m, 2)) * rng.choice([-1, 1], (m, 2))
+    mag[: m // 3] = rng.uniform(-3, 3, (m // 3, 2))
+    mag[::50, 0] = 0.0
+    z = np.zeros((m, 10), dtype)
+    z[:, :2] = mag.astype(dtype)
+    lo2, hi2 = (np.asarray(a) for a in jax.jit(enclosure(_arith, 10))(z, z))
+
+    def c(v):
+        return _exact(dtype(v))
+
+    misses = 0
+    for r in range(m):
+        x, y = _exact(z[r, 0]), _exact(z[r, 1])
+        for k, ex in enumerate(_ARITH_EXACT):
+            if k == 9 and y == 0:
+                assert lo2[r, k] == -np.inf and hi2[r, k] == np.inf
+                continue
+            v = ex(x, y, c)
+            misses += not (_exact(lo2[r, k]) <= v <= _exact(hi2[r, k]))
+    assert misses == 0
+    # a few ulps wide (division: DIV_ULPS + 1 outward steps each side)
+    fin = z[:, 1] != 0
+    width_ulps = (hi2 - lo2)[fin] / np.spacing(np.abs(lo2[fin]).astype(dtype))
+    assert np.nanmax(width_ulps[np.abs(lo2[fin]) > 1e-20]) <= 12
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_division_by_a_huge_constant_whose_reciprocal_is_subnormal(dtype):
+    """u / c with |c| > 1/tiny: fl(1/c) is subnormal, read as 0 (DAZ), so XLA gives 0 for
+    1e308 / 1e308; the enclosure still holds the exact quotient (margin 2 tiny |u|)."""
+    big = 1e308 if dtype == np.float64 else 1e38
+    f = lambda z: z / big
+    x = np.array([[big], [-1.7 * big], [3.0], [1e-30], [0.0]], dtype)
+    lo2, hi2 = (np.asarray(a)[:, 0] for a in jax.jit(enclosure(f, 1))(x, x))
+    own = np.asarray(jax.jit(jax.vmap(f))(x))[:, 0]
+    for r in range(x.shape[0]):
+        ex = _exact(x[r, 0]) / _exact(dtype(big))
+        assert _exact(lo2[r]) <= ex <= _exact(hi2[r]) and lo2[r] <= own[r] <= hi2[r]
+    assert np.all(hi2 - lo2 <= 20)  # 4 tiny |u| + a few ulps
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_flushed_subnormal_results_of_either_sign_stay_enclosed(dtype):
+    """Products and quotients whose exact value is a subnormal of either sign are flushed
+    to +-0 (FTZ): the outward steps move by at least the smallest normal, on both sides."""
+    tiny = np.finfo(dtype).tiny
+    f = lambda z: jnp.stack([z[0] * z[1], z[0] / 32.0, z[0] * 0.1])
+    x = np.array([[4 * tiny, 0.0625, 0], [-4 * tiny, 0.0625, 0], [-3 * tiny, -0.3, 0]], dtype)
+    lo2, hi2 = (np.asarray(a) for a in jax.jit(enclosure(f, 3))(x, x))
+    for r in range(3):
+        u, v = _exact(x[r, 0]), _exact(x[r, 1])
+        for k, ex in enumerate([u * v, u / 32, u * _exact(dtype(0.1))]):
+            assert 0 < abs(ex) < tiny  # a subnormal
+            assert _exact(lo2[r, k]) <= ex <= _exact(hi2[r, k]), (r, k)
+    assert np.all(hi2 - lo2 <= 8 * tiny)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_sums_and_dots_hold_exact_and_reordered_values(dtype):
+    """jnp.sum and dot of 4 cancelling terms at point boxes: the enclosure (sequential sum
+    widened by (k-1) u sum|x_i|; midpoint-radius dot) holds the exact value and the float
+    sum in every order (24 sequential orders, 3 pairwise), XLA's own among them."""
+    import itertools
+
+    rng = np.random.default_rng(22)
+    big = 1e16 if dtype == np.float64 else 1e8
+    coef = np.array([1.0, -1.0, 0.7, 3.0])
+    f = lambda z: jnp.stack([jnp.sum(z), jnp.dot(jnp.asarray(coef, z.dtype), z), z[2], z[3]])
+    x = rng.choice([big, -big, 1.0, 0.7, -0.3, 3.3], (800, 4)).astype(dtype)
+    lo2, hi2 = (np.asarray(a) for a in jax.jit(enclosure(f, 4))(x, x))
+    own = np.asarray(jax.jit(jax.vmap(f))(x))
+    assert np.all((lo2 <= own) & (own <= hi2))
+    sums = []
+    for p in itertools.permutations(range(4)):
+        s = x[:, p[0]]
+        for i in p[1:]:
+            s = s + x[:, i]
+        sums.append(s)
+    for a, b, c, d in [(0, 1, 2, 3), (0, 2, 1, 3), (0, 3, 1, 2)]:
+        sums.append((x[:, a] + x[:, b]) + (x[:, c] + x[:, d]))
+    sums = np.stack(sums, 1)
+    assert sums.dtype == dtype and np.ptp(sums, axis=1).max() > 1  # orders do differ
+    assert np.all((lo2[:, :1] <= sums) & (sums <= hi2[:, :1]))
+    cs = [_exact(dtype(c)) for c in coef]
+    for r in range(0, 800, 4):
+        xs = [_exact(t) for t in x[r]]
+        assert _exact(lo2[r, 0]) <= sum(xs) <= _exact(hi2[r, 0])
+        assert _exact(lo2[r, 1]) <= sum(c * t for c, t in zip(cs, xs)) <= _exact(hi2[r, 1])
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_division_by_sqrt_holds_xlas_rsqrt_values(dtype):
+    """XLA computes a / sqrt(b) in f as a * rsqrt(b): rsqrt errs by at most SQRT_ULPS / 2
+    ulps (re-measured against mpmath), and f's own values at point boxes are enclosed."""
+    rng = np.random.default_rng(23)
+    b = np.exp(rng.uniform(-40, 40, 1000)).astype(dtype)
+    r = np.asarray(jax.jit(lax.rsqrt)(jnp.asarray(b)))
+    worst = 0.0
+    with mpmath.workprec(120):
+        for x, y in zip(b, r):
+            ex = 1 / mpmath.sqrt(mpmath.mpf(float(x)))
+            worst = max(worst, float(abs(mpmath.mpf(float(y)) - ex)) / np.spacing(dtype(ex)))
+    assert worst <= SQRT_ULPS / 2, worst
+    f = lambda z: jnp.stack([z[0] / jnp.sqrt(z[1]), 3.0 / jnp.sqrt(z[1])])
+    z = np.exp(rng.uniform(-20, 20, (100000, 2))).astype(dtype)
+    lo2, hi2 = (np.asarray(a) for a in jax.jit(enclosure(f, 2))(z, z))
+    own = np.asarray(jax.jit(jax.vmap(f))(jnp.asarray(z)))
+    assert np.all((lo2 <= own) & (own <= hi2))
+
+
+# ---------------------------------------------------------------------------------------
+# Hand examples at a zero endpoint: division, integer powers, x**0, empty rows
+# ---------------------------------------------------------------------------------------
+
+
+def _at_zero(z):
+    two_half = jnp.asarray(2.5, z.dtype)
+    return jnp.stack([z[0] / z[1], z[2] ** 2, z[3] ** 3, z[4] ** -1, z[0] ** 0, two_half])
+
+
+def test_division_and_powers_at_a_zero_endpoint():
+    """Known answers. A denominator box [0, b] gives [-inf, inf], not [a/b, inf]: -0.0 is a
+    point of the box (-0.0 == 0), and x / -0.0 = -inf. [-1, 0]**-1 likewise ([-inf, -1] and
+    +inf at +0). Powers are exact at 0 up to rounding; x**0 is [1, 1]."""
+    lo = np.array(
+        [[0.0, 1.0, -2.0, 0.0, -1.0, 0.0], [1.0, 0.0, -2.0, -3.0, 0.0, 0.0], [0.0, 2.0, 0.0, 0.0, 0.0, 0.0]]
+    )
+    hi = np.array(
+        [[2.0, 4.0, 0.0, 3.0, 0.0, 0.0], [2.0, 3.0, 1.0, 0.0, 2.0, 0.0], [0.0, 2.0, 0.0, 0.0, 0.0, 0.0]]
+    )
+    lo2, hi2 = (np.asarray(a) for a in jitted_bound(_at_zero, 6)(lo, hi))
+    tiny = np.finfo(np.float64).tiny
+    ulp = np.finfo(np.float64).eps
+    # [0, 2] / [1, 4] = [0, 2]; [-2, 0]^2 = [0, 4]; [0, 3]^3 = [0, 27]; [-1, 0]^-1: all
+    assert -4 * tiny <= lo2[0, 0] <= 0 and 2 <= hi2[0, 0] <= 2 * (1 + 8 * ulp)
+    assert lo2[0, 1] == 0 and 4 <= hi2[0, 1] <= 4 * (1 + 4 * ulp)
+    assert -4 * tiny <= lo2[0, 2] <= 0 and 27 <= hi2[0, 2] <= 27 * (1 + 4 * ulp)
+    assert lo2[0, 3] == -np.inf and hi2[0, 3] == np.inf
+    # [1, 2] / [0, 3], [-2, 1]^2 = [0, 4], [-3, 0]^3 = [-27, 0], [0, 2]^-1
+    assert lo2[1, 0] == -np.inf and hi2[1, 0] == np.inf
+    assert lo2[1, 1] == 0 and 4 <= hi2[1, 1] <= 4 * (1 + 4 * ulp)
+    assert -27 * (1 + 4 * ulp) <= lo2[1, 2] <= -27 and 0 <= hi2[1, 2] <= 4 * tiny
+    assert lo2[1, 3] == -np.inf and hi2[1, 3] == np.inf
+    # x**0 and a constant component: exactly [1, 1] and [2.5, 2.5]; point boxes at 0
+    assert np.all(lo2[:, 4] == 1) and np.all(hi2[:, 4] == 1)
+    assert np.all(lo2[:, 5] == 2.5) and np.all(hi2[:, 5] == 2.5)
+    assert lo2[2, 0] <= 0 <= hi2[2, 0] and lo2[2, 1] <= 0 <= hi2[2, 1] <= 4 * tiny
+    # f's own values at the corners, at -0.0 and inside are all enclosed (inf included)
+    g = np.linspace(0, 1, 9)
+    for r in range(lo.shape[0]):
+        pts = np.clip(lo[r] + g[:, None] * (hi[r] - lo[r]), lo[r], hi[r])
+        pts = np.concatenate([pts, [np.where(lo[r] == 0, -0.0, lo[r]), hi[r]]])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            vals = np.asarray(_points_map(_at_zero)(jnp.asarray(pts[None])))[0]
+        assert np.isneginf(vals[-2, 0]) or r != 1  # 1 / -0.0
+        assert np.all((lo2[r] <= vals) & (vals <= hi2[r]) | np.isnan(vals)), r
+
+
+def test_rows_with_nan_or_inverted_bounds_are_empty():
+    """A row with lo > hi or a NaN bound in any coordinate is empty in every component, even
+    one that does not depend on that coordinate (the constant 2.5)."""
+    lo = np.array([[np.nan, 1, 0, 0, 1, 0], [1, 1, 0, 0, 1, 0], [1, 1, 0, 0, 1, 0]], float)
+    hi = np.array([[1, 2, 1, 1, 2, 1], [1, 2, 1, 1, 2, np.nan], [1, 2, 1, 1, 2, -1]], float)
+    lo2, hi2 = (np.asarray(a) for a in jitted_bound(_at_zero, 6)(lo, hi))
+    assert np.all(np.isnan(lo2) & np.isnan(hi2))

@@ -751,15 +751,21 @@ class Outer:
         pad: widening in box widths (default 1 for ``"corners"`` without ``curvature``,
             as CMGDB pads; else 0).
         curvature: optional ``(n, n)`` bounds ``M_ij >= sup |d^2 f_i / dx_j^2|`` over the
-            domain (a number means all entries). The multilinear interpolant of the lattice
-            values is a convex combination of them, and differs from ``f`` on a lattice
-            cell by at most ``e_i = sum_j M_ij h_j^2 / 8`` (``h_j`` the cell width), so
-            ``[min - e, max + e]`` over the lattice images encloses ``f(box)``: rigorous
-            for a ``C^2`` map given a true ``M``.
+            domain (a number means all entries). The multilinear interpolant ``I f`` of the
+            lattice values is a convex combination of them, and differs from ``f`` on a
+            lattice cell by at most ``e_i = sum_j M_ij h_j^2 / 8``, ``h_j = w_j / (k - 1)``
+            the lattice cell width (``w_j`` the box width at the boxes' depth): ``I`` is the
+            product of the 1-D linear interpolations ``I_j`` (each a convex combination),
+            ``f - I f = sum_j I_1 ... I_{j-1} (f - I_j f)`` and ``|f - I_j f| <=
+            M_ij h_j^2 / 8``, so mixed derivatives do not enter; ``[min - e, max + e]`` over
+            the lattice images encloses ``f(box)``, and the bound is attained (``x^2`` on a
+            box centred at 0): rigorous for a ``C^2`` map given a true ``M``.
 
     Guarantees: with ``"interval"``, or ``"corners"`` with a true ``curvature``, the hit
-    boxes contain the whole image of each box (rounding is accounted for by widening
-    every bound by a few ulps), so a covering cannot lose the set. Padded corners without
+    boxes contain the whole image of each box (rounding is accounted for: the box as the
+    engine places it from its key, and its lattice, are widened by ``8 eps (|lower| +
+    |upper|)`` so as to hold the exact box, ``e`` is taken for the widened cells, and every
+    bound is widened by a few ulps), so a covering cannot lose the set. Padded corners without
     ``curvature`` are a heuristic that holds once boxes are small compared with the
     scale on which ``f`` bends (CMGDB's choice). Neither holds for a discontinuous map
     (the drill at grazing): the image of a box that straddles a discontinuity is not near

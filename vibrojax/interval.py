@@ -17,7 +17,8 @@ What is enclosed
 The *exact real value* of the expression the jaxpr spells out, with its floating-point
 constants taken as exact numbers. Rounding to nearest is monotone, so the floating-point
 value that ``f`` itself computes at a point of the box is enclosed too (the allowances
-below are sized for that as well).
+below are sized for that as well, including XLA's rewrites of ``f`` listed there, with one
+exception, ``exp(a) * exp(b)``).
 Each rule is exact for its primitive on its own, so a component in which every variable
 occurs once (``1 - 1.4 x^2 + y``, both Hénon components) gets its exact range up to
 rounding, and its width ratio to the range tends to 1 as the box shrinks. When a variable
@@ -28,9 +29,27 @@ f(c) + J(X)(X - c), intersected with this one, would give ratio -> 1; not implem
 
 Rounding (how rigour is obtained)
 ---------------------------------
-* IEEE ``+ - * /`` and ``sqrt`` are correctly rounded: after each one the lower bound is
-  moved one ulp down and the upper bound one ulp up (``jnp.nextafter``), which encloses
-  the exact result. XLA:CPU flushes subnormal results to zero and reads subnormal operands
+* IEEE ``+ - *`` are correctly rounded: after each one the lower bound is moved one ulp
+  down and the upper bound one ulp up (``jnp.nextafter``), which encloses the exact result.
+* Quotients are widened by ``DIV_ULPS = 2`` ulps (and one more step) and square roots by
+  ``SQRT_ULPS = 4``, because XLA's algebraic simplifier rewrites them, in the bounds'
+  program as in ``f``'s. It turns ``u / c`` by a constant (a literal, or a bound XLA folds
+  to one) into ``u * r``, ``r = fl(1/c)``: two roundings, ``fl(u r) = (u / c)(1 + d1)(1 + d2)``
+  with ``|d1|, |d2| <= eps/2``, an error ``<= eps |u / c| (1 + eps/4)``, below 2 ulps of
+  the result (an ulp is at least ``eps |q| / 2``). One outward ulp missed the exact ``x / 49``
+  at ~6 % of float64 points. Where ``|c| > 1 / tiny``, ``r`` is subnormal and read as 0
+  (DAZ): ``1e308 / 1e308`` gives 0, so quotients are also widened by ``2 tiny |u|``
+  (``u * r`` errs by less than ``tiny |u|``). ``a / sqrt(b)`` becomes ``a * rsqrt(b)`` in
+  ``f``; XLA:CPU's ``rsqrt`` errs by up to 1.6 ulps (float32; 1.0 in float64), so ``f``'s
+  value is off from ``a / sqrt(b)`` by up to ``(2 * 1.6 + 1) eps/2`` relative, which the
+  ``sqrt`` allowance (at least twice rsqrt's measured error, as for the transcendental
+  functions below; tests/test_interval.py re-measures it) and the quotient's cover. Other
+  rewrites seen with jax 0.10 (``(x c1) c2 -> x fl(c1 c2)``, ``(x + c1) + c2``,
+  ``sqrt(x x) -> |x|``, ``log(exp(x)) -> x``) move ``f``'s own value by about an ulp or
+  not at all; ``exp(a) exp(b) -> exp(a + b)`` moves it by up to ``|a + b| eps/2``
+  relative, which no allowance here covers: such an ``f``'s own values may lie outside
+  the enclosure, its exact values do not.
+* XLA:CPU flushes subnormal results to zero and reads subnormal operands
   as zero (FTZ/DAZ, seen with jax 0.10), so every outward step also moves
   by at least the smallest normal number, and no bound is ever left as a subnormal of the
   unsafe sign (a negative subnormal lower bound read as 0 would be too high).
@@ -55,8 +74,9 @@ Empty results and partial domains
 ``sqrt`` and ``log`` of a box reaching below 0 are enclosed on the part inside their
 domain; a box entirely outside gives NaN bounds, read as the empty set (``f`` is NaN at
 every point there), and NaN propagates through every later rule. ``div`` by a box that
-contains 0 gives ``[-inf, inf]``. Rows of ``lo, hi`` with some ``lo > hi`` (or a NaN)
-give NaN.
+contains 0 gives ``[-inf, inf]``, also when 0 is an endpoint: ``-0.0`` is a point of
+``[0, b]`` (``-0.0 == 0``) and ``x / -0.0 = -inf``, so ``[a/b, inf]`` would not hold
+it. Rows of ``lo, hi`` with some ``lo > hi`` (or a NaN) give NaN.
 
 Supported primitives
 --------------------
@@ -107,6 +127,11 @@ TRANSCENDENTAL_ULPS: dict[str, int] = {
     "tanh": 16,
     "expm1": 16,
 }
+# Widening of quotients and square roots, in ulps (see "Rounding" in the module docstring):
+# XLA computes u / c as u * fl(1/c), off from u / c by up to eps |u / c| < 2 ulps, and
+# a / sqrt(b) as a * rsqrt(b); XLA:CPU's rsqrt errs by up to 1.6 ulps (float32, measured).
+DIV_ULPS = 2
+SQRT_ULPS = 4
 
 
 class Interval(NamedTuple):
@@ -231,15 +256,20 @@ def _mul(a: Interval, b: Interval) -> Interval:
 
 
 def _div(a: Interval, b: Interval) -> Interval:
-    """Endpoint quotients; ``[-inf, inf]`` when the denominator box contains 0."""
+    """Endpoint quotients, widened by ``DIV_ULPS`` ulps and ``2 tiny |u|`` (see the module
+    docstring: XLA computes ``u / c`` as ``u * fl(1/c)``); ``[-inf, inf]`` when the
+    denominator box contains 0 (``x / 0`` is ``+-inf`` by the sign of the zero)."""
     pairs = [(u, v) for u in _candidates(a) for v in _candidates(b)]
     qs = [u / v for u, v in pairs]
     both_inf = [jnp.isinf(u) & jnp.isinf(v) for u, v in pairs]  # inf/inf: anything
     inf = jnp.asarray(jnp.inf, qs[0].dtype)
-    lo = _min([jnp.where(i, -inf, q) for q, i in zip(qs, both_inf)])
-    hi = _max([jnp.where(i, inf, q) for q, i in zip(qs, both_inf)])
+    # fl(1/c) below the smallest normal is read as 0 (DAZ): u * fl(1/c) errs by < tiny |u|
+    flush = [jnp.where(jnp.isinf(u), 0.0, 2 * _tiny(u) * jnp.abs(u)) for u, _ in pairs]
+    lo = _min([jnp.where(i, -inf, q - m) for q, i, m in zip(qs, both_inf, flush)])
+    hi = _max([jnp.where(i, inf, q + m) for q, i, m in zip(qs, both_inf, flush)])
+    lo, hi = _widen_down(lo, DIV_ULPS), _widen_up(hi, DIV_ULPS)
     zero_in = (b.lo <= 0) & (b.hi >= 0) & ~(jnp.isnan(a.lo) | jnp.isnan(a.hi))
-    return Interval(jnp.where(zero_in, -inf, _down(lo)), jnp.where(zero_in, inf, _up(hi)))
+    return Interval(jnp.where(zero_in, -inf, lo), jnp.where(zero_in, inf, hi))
 
 
 def _max_rule(a: Interval, b: Interval) -> Interval:
@@ -304,9 +334,9 @@ def _empty_below(x: Interval, out: Interval, bound: float) -> Interval:
 
 
 def _sqrt(a: Interval) -> Interval:
-    """Correctly rounded, increasing on [0, inf): one ulp outward, clipped at 0."""
-    lo = jnp.maximum(_down(jnp.sqrt(jnp.maximum(a.lo, 0))), 0)
-    return _empty_below(a, Interval(lo, _up(jnp.sqrt(a.hi))), 0.0)
+    """Increasing on [0, inf): ``SQRT_ULPS`` ulps outward (for f's rsqrt), clipped at 0."""
+    lo = jnp.maximum(_widen_down(jnp.sqrt(jnp.maximum(a.lo, 0)), SQRT_ULPS), 0)
+    return _empty_below(a, Interval(lo, _widen_up(jnp.sqrt(a.hi), SQRT_ULPS)), 0.0)
 
 
 def _monotone(name: str, fn: Callable, dom_lo: float | None, rng: tuple[float, float]):

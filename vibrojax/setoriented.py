@@ -392,7 +392,9 @@ class OuterBoxMap:
         dt = device_key_dtype()
         d = boxes.depth
         params = (self.grid.shifts(d).astype(dt), self.grid.cells(d).astype(dt),
-                  self.grid.width(d), self.points.interpolation_error(self.grid.width(d)))
+                  self.grid.width(d),  # cells of the lattice widened by _box_slack (+ rounding)
+                  self.points.interpolation_error(
+                      self.grid.width(d) + 4 * (self.points.k - 1) * _box_slack(self.grid)))
         mine = distributed.share(len(boxes))
         n, N = self.grid.ndim, mine.stop - mine.start
         # small collections run in smaller power-of-two batches (each compiles once)
@@ -451,6 +453,18 @@ def _compiled_outer(f: Map, grid: BoxGrid, mode: Outer) -> Callable:
     return _KERNELS[key][1]
 
 
+def _box_slack(grid: BoxGrid) -> np.ndarray:
+    """How far :func:`_outer_rects` moves a box's bounds outward, ``8 eps (|lower| + |upper|)``.
+
+    ``centre -+ radius`` (:func:`_place`) is rounded, inward about half the time, by less
+    than ``3 eps (|lower| + |upper|)``, and the key lookup assigns to a box floats up to
+    ``2 eps (|lower| + |upper|)`` outside it: the widened box holds the exact box and every
+    point keyed to it, so the enclosure (or the lattice hull) is taken over all of it.
+    """
+    return 8 * float(jnp.finfo(jnp.result_type(float)).eps) * (np.abs(grid.lower)
+                                                                + np.abs(grid.upper))
+
+
 def _outer_rects(f, grid: BoxGrid, mode: Outer, enclose, keys, shifts, cells, width, err):
     """Image rectangles of the boxes ``keys`` in cell indices: first cell, extent, and
     whether the enclosure leaves the domain (see :class:`OuterBoxMap`)."""
@@ -458,18 +472,22 @@ def _outer_rects(f, grid: BoxGrid, mode: Outer, enclose, keys, shifts, cells, wi
     fdt = jnp.result_type(float)
     if enclose is None:
         u = jnp.broadcast_to(jnp.asarray(mode.lattice(n), fdt), (keys.shape[0], mode.k**n, n))
-        x = _place(grid, keys, shifts, cells, width, u)
+        x0 = _place(grid, keys, shifts, cells, width, u)
+        # f at the lattice of the box widened by _box_slack, whose hull holds the exact box;
+        # admissibility decided at the lattice as placed
+        x = x0 + jnp.asarray(_box_slack(grid), fdt) * u
         y = _images(f, x.reshape(-1, n)).reshape(x.shape)
         ok = jnp.all(jnp.isfinite(y), axis=-1)
         if f.admissible is not None:
-            ok = ok & f.admissible(x.reshape(-1, n)).reshape(ok.shape)
+            ok = ok & f.admissible(x0.reshape(-1, n)).reshape(ok.shape)
         lo = jnp.min(jnp.where(ok[..., None], y, jnp.inf), axis=1)
         hi = jnp.max(jnp.where(ok[..., None], y, -jnp.inf), axis=1)
         empty = ~jnp.any(ok, axis=1)
     else:
         u = jnp.ones((keys.shape[0], 1, n), fdt)
-        blo = _place(grid, keys, shifts, cells, width, -u)[:, 0]
-        bhi = _place(grid, keys, shifts, cells, width, u)[:, 0]
+        eps_box = jnp.asarray(_box_slack(grid), fdt)  # the enclosure's box holds the exact box
+        blo = _place(grid, keys, shifts, cells, width, -u)[:, 0] - eps_box
+        bhi = _place(grid, keys, shifts, cells, width, u)[:, 0] + eps_box
         lo, hi = enclose(blo, bhi)
         empty = ~jnp.all(jnp.isfinite(lo) & jnp.isfinite(hi), axis=1)
     lower = jnp.asarray(grid.lower, fdt)

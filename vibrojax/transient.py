@@ -567,10 +567,13 @@ def lifetime_statistics(result: Lifetimes, *, tail_start: int | None = None,
     fit_t = censored_exponential_fit(t, c, level)
     rng = np.random.default_rng(seed)
     boot = np.empty(max(bootstrap, 0))
-    for b in range(boot.size):
-        i = rng.integers(0, E, E)
-        k = int((~c[i]).sum())
-        boot[b] = n[i].sum() / k if k else np.inf
+    # resamples in chunks of ~4M indices: rng.integers(0, E, (m, E)) draws the same stream
+    # as m calls rng.integers(0, E, E), so the values are those of a loop over resamples
+    step = max(1, (1 << 22) // E)
+    for b0 in range(0, boot.size, step):
+        i = rng.integers(0, E, (min(step, boot.size - b0), E))
+        k = (~c[i]).sum(axis=1)
+        boot[b0:b0 + len(i)] = np.where(k > 0, n[i].sum(axis=1) / np.maximum(k, 1), np.inf)
     a = 1.0 - level
     if bootstrap < 1:
         boot_ci = (math.nan, math.nan)

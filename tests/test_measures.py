@@ -2,6 +2,7 @@
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -53,6 +54,7 @@ def test_impulse_rate_is_the_momentum_identity_with_its_boundary_term():
     assert np.all(np.asarray(a.failed) == 0)
 
 
+@pytest.mark.slow
 def test_a_batch_of_designs_equals_one_design_at_a_time():
     # (3 steps: the map expands rounding differences by up to ~1e4 per step, so a vmapped
     # and a plain call, which round differently, separate within ~8 steps)
@@ -153,6 +155,7 @@ def test_pool_is_the_ratio_of_sums_with_a_delta_method_interval():
     assert p["energy_rate"][1] == pytest.approx(1.96 * np.std(boot), rel=0.25)
 
 
+@pytest.mark.slow
 def test_invariant_measure_average_agrees_with_orbit_time_averages():
     # The hopping regime (ball at rest, oscillator hopping), a map of the release phase. With
     # a preload of 2e4 m/s^2 the hops are short and the map mildly expanding, so a 1-D Ulam
@@ -195,3 +198,160 @@ def test_bad_input_raises():
         vj.RemovalModel(threshold=-1.0)
     with pytest.raises(ValueError, match="ball_mass"):
         vj.RemovalModel(ball_mass=0.0)
+
+
+# ------------------------------------------- user-facing values against independent references
+def test_impulse_identity_by_hand():
+    # (1 + μ) g + μ F_A/M from the model's fields: 51·9.81 + 50·25 = 500.31 + 1250 = 1750.31,
+    # and with arrays of μ (broadcast): 11·3.7 + 10·(−2) = 20.7, 201·3.7 + 200·(−2) = 343.7.
+    assert float(M.impulse_identity(vj.FreeMassDrill(mass_ratio=50.0, gravity=9.81,
+                                                      preload=25.0))) == pytest.approx(1750.31)
+    got = M.impulse_identity(vj.FreeMassDrill(mass_ratio=jnp.array([10.0, 200.0]), gravity=3.7,
+                                              preload=-2.0))
+    np.testing.assert_allclose(np.asarray(got), [20.7, 343.7], rtol=1e-14)
+
+
+def _hand_info(steps):
+    """An ImpactInfo of hand-set steps: dicts of the fields that matter to `blows`."""
+    def col(name, default, dtype=np.float64):
+        return jnp.asarray(np.array([st.get(name, default) for st in steps], dtype))
+    return vj.ImpactInfo(
+        flight_time=col("flight_time", 1e-3), deflector_hits=col("hits", 0, np.int32),
+        deflector_impulse=col("impulse", 0.0), deflector_energy=col("E", 0.0),
+        status=col("status", int(vj.Status.OK), np.int32), impact_speed=col("speed", 1.0),
+        rest_time=col("rest", np.inf), pinch_time=col("pinch", np.inf),
+        carry_time=col("carry", 0.0), iterations=col("iterations", 1, np.int32))
+
+
+def test_blow_split_and_threshold_on_hand_built_steps():
+    """Blows of hand-built steps against the module's rule worked by hand (α2 = 0.7, r = α2²
+    = 0.49, g = 9.81, φ = π/2 so the ball leaves the plunger at U = x; threshold 2e-4 J on a
+    2 g ball, e_th = 0.1 J/kg; w = 1e8 J/m³).
+
+    Rest then pinch (a ball that started free): the free flight from (U, ẏ) reaches the
+    deflector at v₁² = ẏ² + 2gU and the Zeno sequence of bounces takes all of ½v₁² =
+    ½ẏ² (the throw's share) + gU (gravity's share), first blow ½(1 − r)v₁², count inf; the
+    pinch blow is the rest, E − ½ẏ² − gU, and is removal (e − e_th)/w when above e_th. A
+    pinch without a rest, or after a carried start, lumps the step's E into one blow. A
+    free step of n hits has blows first·rᵏ with first = E(1 − r)/(1 − rⁿ)."""
+    model = vj.FreeMassDrill()
+    g, r = 9.81, 0.49
+    assert (model.gravity, model.alpha2) == (g, 0.7)
+    half_pi = math.pi / 2
+    rest = {"rest": 4e-3, "pinch": 7e-3, "hits": 12, "status": int(vj.Status.LANDED)}
+    steps = [
+        # A: dropped from rest at U = 2 mm: ½v₁² = gU = 0.01962 (gravity's only); pinch 0.5
+        ((half_pi, 2e-3, 0.3, 0.0), {**rest, "E": 0.01962 + 0.5}),
+        # A2: the same E from U = 4 mm: gravity takes 0.01962 more, the pinch 0.48038
+        ((half_pi, 4e-3, 0.3, 0.0), {**rest, "E": 0.01962 + 0.5}),
+        # B: thrown down at 0.8 m/s from U = 1 mm: ½v₁² = 0.32 + 0.00981; pinch 0.05 < e_th;
+        # first blow 0.51·0.32981 = 0.1682031 > e_th, the next 0.0824195 below
+        ((half_pi, 1e-3, 0.0, -0.8), {**rest, "status": int(vj.Status.PINCH),
+                                          "E": 0.32 + 0.00981 + 0.05}),
+        # B2: thrown up at 0.8 m/s: the same speed at the deflector, the same blows
+        ((half_pi, 1e-3, 0.0, 0.8), {**rest, "status": int(vj.Status.PINCH),
+                                         "E": 0.32 + 0.00981 + 0.05}),
+        # C: pinch without a rest: E = 0.3 lumped, one blow above e_th
+        ((half_pi, 1e-3, 0.0, -0.8), {"pinch": 2e-3, "hits": 3, "E": 0.3}),
+        # D: a carried start, then rest and pinch: E = 0.07 lumped, below e_th
+        ((half_pi, 1e-3, 0.0, 0.0), {**rest, "carry": 1e-5, "E": 0.07}),
+        # E: free flight, 6 hits, first blow 1: 1, .49, .2401, .117649 above e_th, .0576 not
+        ((half_pi, 1e-3, 0.0, -1.0), {"hits": 6, "E": (1 - r**6) / (1 - r)}),
+        # F: nothing hit the deflector
+        ((half_pi, 1e-3, 0.0, -1.0), {"hits": 0, "E": 0.0}),
+    ]
+    z = jnp.asarray([s[0] for s in steps])
+    info = _hand_info([s[1] for s in steps])
+    removal = vj.RemovalModel(ball_mass=2e-3, threshold=2e-4, specific_energy=1e8)
+    blows = jax.jit(M.blows)  # one compilation for the three removal models (0.8 s, not 5)
+    b = blows(model, z, info, removal)
+    first_b = 0.51 * 0.32981
+    expect = {
+        "first": [0.51 * 0.01962, 0.51 * 0.03924, first_b, first_b, 0, 0, 1.0, 0],
+        "count": [np.inf, np.inf, np.inf, np.inf, 0, 0, 6, 0],
+        "pinch": [0.5, 0.48038, 0.05, 0.05, 0.3, 0.07, 0, 0],
+        "lumped": [False, False, False, False, True, True, False, False],
+        "above": [1, 1, 1, 1, 1, 0, 4, 0],
+        "removed": np.array([0.4, 0.38038, first_b - 0.1, first_b - 0.1, 0.2, 0,
+                             1 + 0.49 + 0.2401 + 0.117649 - 4 * 0.1, 0]) / 1e8}
+    for name, want in expect.items():
+        np.testing.assert_allclose(np.asarray(getattr(b, name)), want, rtol=1e-12, atol=1e-15,
+                                   err_msg=name)
+    # Gravity's share of the flight: the pinch blows of A and A2 differ by g·ΔU exactly.
+    assert float(b.pinch[0] - b.pinch[1]) == pytest.approx(g * 2e-3, rel=1e-12)
+    # The threshold in J converts per unit ball mass: a 1 g ball, e_th = 0.2 J/kg, drops the
+    # 0.1682 first blows of B/B2 and the 0.117649 blow of E.
+    b1 = blows(model, z, info, vj.RemovalModel(ball_mass=1e-3, threshold=2e-4,
+                                               specific_energy=1e8))
+    np.testing.assert_array_equal(np.asarray(b1.above), [1, 1, 0, 0, 1, 0, 3, 0])
+    # e_th = 0 (allowed): every blow counts, the Zeno sequences' infinitely many included.
+    b0 = blows(model, z, info, vj.RemovalModel(threshold=0.0, specific_energy=1e8))
+    np.testing.assert_array_equal(np.asarray(b0.above), [np.inf] * 4 + [1, 1, 6, 0])
+    np.testing.assert_allclose(np.asarray(b0.removed)[4:],
+                               np.array([0.3, 0.07, (1 - r**6) / (1 - r), 0]) / 1e8, rtol=1e-12)
+
+
+def _pinch_blows_reference(model, z, E, eth):
+    """Blows of one step that ends in a pinch after the ball came to rest, from scratch: the
+    ball's free flight from (U, ẏ) deposits the bounces ½(1 − α2²)v₁²α2^(2k) (k = 0, 1, …,
+    v₁² = ẏ² + 2gU), the pinch the remainder E − ½v₁². (number above e_th, Σ (e − e_th))."""
+    U = max(z[1] - model.u0 * math.cos(z[0]), 0.0)
+    v1sq = z[3] ** 2 + 2 * model.gravity * U
+    r = model.alpha2**2
+    e, count, over = 0.5 * (1 - r) * v1sq, 0, 0.0
+    while e > eth:
+        count, over, e = count + 1, over + e - eth, e * r
+    pinch = E - 0.5 * v1sq
+    if pinch > eth:
+        count, over = count + 1, over + pinch - eth
+    return count, over
+
+
+def test_time_averages_and_pool_recomputed_from_step_samples():
+    """time_averages' sums and rates (time, energy, impulse, removal, blows above threshold,
+    landings) and pool's pooled values against numpy over step_samples of the same orbits.
+
+    The orbits: the oscillator released from the resting ball at the pool test's ~100
+    phases (the same call, so time_averages compiles once for both), 6 steps each: every
+    step a hop, a pinch on the resting ball and a plastic landing (LANDED). The ball rests on
+    the deflector (U = 0, ẏ = 0), so each step's deflector energy E (spread 3e-4 … 470 J/kg)
+    is one pinch blow; e_th = 100 J/kg puts blows on both sides. ~600 steps of one design
+    suffice: the sums are exact to rounding, so a per-step or per-orbit fault shows at any
+    size; only step_samples adds a compilation."""
+    model = vj.FreeMassDrill()
+    acc = model.u0 * model.omega**2
+    th = (model.gravity + model.preload) / acc
+    rng = np.random.default_rng(2)
+    phi = rng.uniform(0, 2 * np.pi, 200)
+    phi = phi[np.cos(phi) >= th]
+    z0 = np.asarray(da.release_states(model, jnp.asarray(phi)))
+    removal = vj.RemovalModel(ball_mass=1e-3, threshold=0.1, specific_energy=2e8)
+    eth = 0.1 / 1e-3
+    a = vj.time_averages(model, z0, 6, removal=removal)
+    s = M.step_samples(model, z0, 6)
+    zs = np.asarray(s.states)
+    np.testing.assert_array_equal(zs[:, 0], z0)  # the state each step starts from
+    status = np.asarray(s.status)
+    assert np.all(status == vj.Status.LANDED)
+    ft, E = np.asarray(s.flight_time), np.asarray(s.deflector_energy)
+    imp = np.asarray(s.deflector_impulse)
+    ref = np.array([[_pinch_blows_reference(model, zs[o, j], E[o, j], eth) for j in range(6)]
+                    for o in range(len(z0))])  # (orbits, steps, 2)
+    above, removed = ref[..., 0].sum(axis=1), ref[..., 1].sum(axis=1) / 2e8
+    assert 0.2 < np.mean(ref[..., 0]) < 0.8  # blows on both sides of the threshold
+    T = ft.sum(axis=1)
+    for name, want in (("time", T), ("energy", E.sum(axis=1)), ("impulse", imp.sum(axis=1)),
+                       ("above", above), ("removed", removed), ("steps", np.full(len(T), 6)),
+                       ("landed", np.full(len(T), 6)), ("failed", np.zeros(len(T))),
+                       ("lumped", np.zeros(len(T))), ("first_landing", np.zeros(len(T))),
+                       ("energy_rate", E.sum(axis=1) / T), ("impulse_rate", imp.sum(axis=1) / T),
+                       ("removal_rate", removed / T), ("blow_rate", above / T),
+                       ("plunger_rate", 6 / T), ("mean_flight_time", T / 6),
+                       ("landed_fraction", np.ones(len(T)))):
+        np.testing.assert_allclose(np.asarray(getattr(a, name)), want, rtol=1e-12,
+                                   atol=1e-300, err_msg=name)
+    p = M.pool(a)
+    for name, q in (("energy_rate", E), ("impulse_rate", imp), ("removal_rate", removed),
+                    ("blow_rate", above), ("plunger_rate", np.full(len(T), 6))):
+        assert p[name][0] == pytest.approx(q.sum() / T.sum(), rel=1e-12), name
+    assert p["landed_fraction"][0] == 1.0

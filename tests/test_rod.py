@@ -22,17 +22,25 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import SEED_Z0
-from scipy.integrate import quad
+from scipy.integrate import quad, solve_ivp
+from scipy.optimize import minimize_scalar
 
 import vibrojax as vj
 from vibrojax.models.rod import (
+    BIT_FREE,
+    BIT_UNLOADING,
     RodDrill,
     coupled_simulate,
     deflector_impacts,
     drive,
     exponential_pulses,
+    lundberg_fraction,
     rectangular_pulses,
+    rest_state,
     rigid_pulse_decay,
+    rock_stored_energy,
+    rock_surface,
+    rod_energy,
     strike,
 )
 from vibrojax.simulate import Orbit
@@ -359,6 +367,7 @@ def _orbit(model, z0, n):
     return Orbit(np.array(ts), np.array(zs), info, model), ma
 
 
+@pytest.mark.slow
 def test_deflector_impacts_of_an_orbit():
     """The impacts `deflector_impacts` places lie where `vibrojax.reconstruct` has the ball on
     the deflector, and carry the map's deflector impulse of each leg."""
@@ -404,3 +413,187 @@ def test_two_way_coupling_reaches_the_rigid_map():
     errs = np.array(errs)
     assert np.all(errs[1] < errs[0] / 5)
     assert np.all(errs[1] < [2e-4, 5e-3, 1e-2])
+
+
+# ------------------------------------------- user-facing values against independent references
+def test_lundberg_fraction_against_the_integrated_bit_rock_ode():
+    """`lundberg_fraction` against the bit–rock ODE integrated by scipy, not its closed form.
+
+    A rectangular pulse (force F0, duration T) reaches the bit as the wave d = F0/Z; the bit
+    end has v_bit = 2d − F/Z and, on the virgin line, F = k u: Z u' = 2F0 − k u. The rock
+    takes the work W = ∫F u' dt and, returning nothing (γ = inf), keeps all of it (after T
+    the force only falls). The fraction is W/(F0²T/Z); in units Z = F0 = T = 1, k = α. The
+    work is a second ODE state (DOP853, rtol 1e-12), so nothing is shared with the closed form
+    2(1 − e^(−α))²/α. Lundberg's maximum, 0.8145 at α ≈ 1.2564, is found by scipy's
+    minimiser on the function itself. Five α from soft to stiff rock suffice (no JAX): a
+    dropped factor or exponent moves the fraction by ≥ 10 % at all of them."""
+    alphas = np.array([0.05, 0.3, 1.2564, 3.0, 12.0])
+
+    def rhs(t, y, k):
+        du = 2.0 - k * y[0]
+        return [du, k * y[0] * du]
+
+    ref = np.array([solve_ivp(rhs, (0.0, 1.0), [0.0, 0.0], args=(a,), method="DOP853",
+                              rtol=1e-12, atol=1e-15).y[1, -1] for a in alphas])
+    np.testing.assert_allclose(lundberg_fraction(alphas), ref, rtol=1e-9)
+    assert float(lundberg_fraction(3.0)) == pytest.approx(ref[3], rel=1e-9)  # a scalar too
+    best = minimize_scalar(lambda a: -lundberg_fraction(a), bounds=(0.1, 10.0), method="bounded",
+                           options={"xatol": 1e-9})
+    assert best.x == pytest.approx(1.2564, abs=1e-3)
+    assert -best.fun == pytest.approx(0.8145, abs=1e-4)
+
+
+def _pulse_bit_force(s, f0, T, kappa, mu):
+    """Rock force s seconds after a rectangular pulse's front reached the bit (see below)."""
+    f = 2.0 * f0 * -math.expm1(-kappa * min(s, T))
+    return f if s <= T else f * math.exp(-mu * (s - T))
+
+
+def test_rock_energy_bookkeeping_against_the_bilinear_law_by_hand():
+    """A cell-aligned rectangular pulse (F0, T = 37τ) into a quiet rod on rock with γ = 10,
+    stopped 3 steps after it has passed the bit (no echo back yet), against the bilinear
+    law worked by hand (s: time since the front reached the bit, κ = k/Z, α = kT/Z):
+
+    * loading on k while the pulse lasts, Z u' = 2F0 − k u: F = 2F0(1 − e^(−κs)), so
+      F_max = 2F0(1 − e^(−α)); then unloading on γk with nothing arriving (d = 0),
+      Z u' = −F: F = F_max e^(−γκ(s − T)), F1 at the end;
+    * work on the rock W = ∫F v_bit dt, v_bit = 2d − F/Z, by quadrature; by hand, the
+      loading triangle F_max²/(2k) less what unloading gave back, (F_max² − F1²)/(2γk);
+    * stored (what unloading now would return): the triangle under the unloading line,
+      ½γk(u − u_s)² = F1²/(2γk); dissipated W − stored = F_max²(1 − 1/γ)/(2k), which
+      further elastic unloading leaves unchanged;
+    * the surface u_s = F_max/k − F_max/(γk) (the penetration), the bit at u_s + F1/(γk);
+    * the rod holds the input F0²T/Z less W less the cell projection's loss, at the bit
+      (1/Z)[∫F² − (∫F)²/τ] per step (emitted wave d − F/Z; the top's constant pulse loses
+      nothing), by quadrature.
+
+    One N = 50 run of 90 steps (plus 5) suffices: for an aligned pulse every quantity is
+    exact at any N (exact boundary solutions), so it holds to rounding, and γ = 10 sets k
+    and γk a factor 10 apart."""
+    n, alpha, gam, f0, after = 50, 1.2564, 10.0, 1000.0, 3
+    base = RodDrill(n_cells=n)
+    tau, Z = float(base.cell_time), float(base.impedance)
+    T = 37 * tau
+    k = alpha * Z / T
+    rod = RodDrill(n_cells=n, rock_stiffness=k, unloading_ratio=gam)
+    d = drive(rod, [0.0], [f0 * T], duration=(n + 37 + after) * tau, shape="rectangular",
+              width=T)
+    s = d.state
+    assert int(s.step) == n + 37 + after and int(s.bit_mode) == BIT_UNLOADING
+    force = functools.partial(_pulse_bit_force, f0=f0, T=T, kappa=k / Z, mu=gam * k / Z)
+
+    def v_bit(x):
+        return (2.0 * f0 if x < T else 0.0) / Z - force(x) / Z
+
+    cells = [(j * tau, (j + 1) * tau) for j in range(37 + after)]  # the bit's steps n, n+1, …
+    q = functools.partial(quad, epsabs=0, epsrel=1e-13)
+    w_quad = sum(q(lambda x: force(x) * v_bit(x), a, b)[0] for a, b in cells)
+    disc = sum(q(lambda x: force(x) ** 2, a, b)[0] - q(force, a, b)[0] ** 2 / tau
+               for a, b in cells) / Z
+    e_in = f0 * f0 * T / Z
+    f_max = 2 * f0 * -math.expm1(-alpha)
+    f1 = f_max * math.exp(-gam * k * after * tau / Z)
+    w_hand = f_max**2 / (2 * k) - (f_max**2 - f1**2) / (2 * gam * k)
+    u_s = f_max / k - f_max / (gam * k)
+
+    assert np.all(d.bit_force[:n] == 0)
+    np.testing.assert_allclose(d.bit_force[n:], cell_means(force, tau, 0, 37 + after),
+                               rtol=1e-11)
+    assert d.input_energy == pytest.approx(e_in, rel=1e-12)
+    assert w_quad == pytest.approx(w_hand, rel=1e-10)
+    assert d.rock_energy == pytest.approx(w_hand, rel=1e-11)
+    stored = float(rock_stored_energy(rod, s))
+    assert stored == pytest.approx(f1**2 / (2 * gam * k), rel=1e-11)
+    assert stored == pytest.approx(0.5 * gam * k * float(s.bit_u - s.surface) ** 2, rel=1e-9)
+    assert d.rock_dissipated == pytest.approx(f_max**2 * (1 - 1 / gam) / (2 * k), rel=1e-11)
+    assert float(rock_surface(rod, s)) == pytest.approx(u_s, rel=1e-12)
+    assert d.penetration == pytest.approx(u_s, rel=1e-12)
+    assert float(s.bit_u) == pytest.approx(u_s + f1 / (gam * k), rel=1e-12)
+    assert d.discretization == pytest.approx(disc, rel=1e-7)
+    assert float(rod_energy(rod, s)) == pytest.approx(e_in - w_hand - disc, rel=1e-10)
+    assert d.rod_energy == float(rod_energy(rod, s))
+    # Five more steps of elastic unloading (still before the echo): the rock gives back
+    # energy and dissipates none.
+    d2 = drive(rod, [0.0], [0.0], duration=5 * tau, shape="rectangular", width=tau, state=s)
+    f2 = f1 * math.exp(-gam * k * 5 * tau / Z)
+    assert d2.rock_energy == pytest.approx((f2**2 - f1**2) / (2 * gam * k), rel=1e-10)
+    assert abs(d2.rock_dissipated) <= 1e-12 * e_in
+    assert d2.penetration == pytest.approx(0.0, abs=1e-12 * u_s)
+
+
+def test_strike_before_the_front_reaches_the_bit():
+    """A ball on a quiet rod for 40 of the N = 50 steps the front needs to reach the bit:
+    a mass on a semi-infinite rod, m V' = −Z V, so V = v0 e^(−λt), λ = Z/m, exactly at the
+    step ends (restitution −V/v0 < 0: the ball still moves down); the ball's energy loss
+    ½m(v0² − V²) is in the rod's waves, less the projection loss Z[∫V² − (∫V)²/τ] per step
+    of the emitted wave V (quadrature); the rock is untouched. 40 steps of one N = 50
+    compilation suffice: λτ ≈ 0.09, so the ball loses 99.9 % of its energy and the
+    projection loss (~1e-3 of it) is resolved."""
+    n, v0 = 50, 2.0
+    rod = RodDrill(n_cells=n)
+    tau, Z, m = float(rod.cell_time), float(rod.impedance), float(rod.ball_mass)
+    lam = Z / m
+    r = strike(rod, v0, duration=40 * tau)
+    v_end = v0 * math.exp(-lam * 40 * tau)
+
+    def v(t):
+        return v0 * math.exp(-lam * t)
+
+    q = functools.partial(quad, epsabs=0, epsrel=1e-13)
+    disc = Z * sum(q(lambda t: v(t) ** 2, j * tau, (j + 1) * tau)[0]
+                   - q(v, j * tau, (j + 1) * tau)[0] ** 2 / tau for j in range(40))
+    assert r.ball_velocity == pytest.approx(v_end, rel=1e-12)
+    assert r.restitution == pytest.approx(-v_end / v0, rel=1e-12)
+    assert r.input_energy == pytest.approx(0.5 * m * v0**2, rel=1e-15)
+    assert r.top_work == pytest.approx(0.5 * m * (v0**2 - v_end**2), rel=1e-12)
+    assert r.discretization == pytest.approx(disc, rel=1e-7)
+    assert r.rod_energy == pytest.approx(0.5 * m * (v0**2 - v_end**2) - disc, rel=1e-11)
+    assert r.contact_time == pytest.approx(40 * tau, rel=1e-12)
+    assert r.rock_energy == 0 and r.fraction == 0 and r.penetration == 0
+    assert np.all(r.bit_force == 0) and float(rock_stored_energy(rod, r.state)) == 0
+
+
+def test_rest_state_is_a_quiet_rod_on_fresh_rock():
+    """`rest_state` as documented: no waves (no rod energy), no ball, the bit touching fresh
+    rock (bit at the surface u = 0, mode free) at zero force (nothing stored), every running
+    total zero, in the working precision (float64 here)."""
+    rod = RodDrill(n_cells=7)
+    s = rest_state(rod)
+    assert s.down.shape == s.up.shape == (7,) and s.down.dtype == jnp.float64
+    assert float(rod_energy(rod, s)) == 0 and float(rock_stored_energy(rod, s)) == 0
+    assert not bool(s.ball_on) and not bool(s.contact) and int(s.bit_mode) == BIT_FREE
+    assert float(s.bit_u) == float(s.surface) == float(rock_surface(rod, s)) == 0
+    for name in ("step", "gap", "ball_v", "bit_force", "u_max", "f_max", "top_work",
+                 "top_impulse", "rock_work", "rock_impulse", "discretization", "contact_time",
+                 "leftover"):
+        assert float(getattr(s, name)) == 0, name
+
+
+def test_deflector_impacts_of_a_hand_built_rattling_leg():
+    """`deflector_impacts` on a hand-built orbit of three legs (no map run): leg 0 free, the
+    ball thrown up at ẏ = 0.3 m/s from U = 2 mm (φ = π/2) and hitting the deflector 3 times;
+    leg 1 starts carried, leg 2 ends in a pinch (both left out). By hand (g = 9.81, α2 = 0.7):
+    it reaches the deflector at D = √(ẏ² + 2gU) = √0.12924 after (ẏ + D)/g (Eq. 28); each
+    rebound leaves at α2 times the arrival speed and returns at that speed 2α2ᵏD/g later.
+    ``covered`` is leg 0's (1 + α2)(1 + α2 + α2²)D over all three legs' impulses."""
+    model = vj.FreeMassDrill()
+    g, a2 = 9.81, 0.7
+    U, yd, t0 = 2e-3, 0.3, 0.125
+    D = math.sqrt(yd**2 + 2 * g * U)
+    states = np.array([[math.pi / 2, U, 0.0, yd], [0.3, 1e-3, 0.0, -0.1],
+                       [0.4, 1e-3, 0.0, -0.1], [0.5, 1e-3, 0.0, -0.1]])
+    imp0 = (1 + a2) * (1 + a2 + a2**2) * D
+    info = vj.ImpactInfo(
+        flight_time=np.array([0.2, 0.01, 0.01]), deflector_hits=np.array([3, 1, 2]),
+        deflector_impulse=np.array([imp0, 0.4, 0.6]), deflector_energy=np.zeros(3),
+        status=np.zeros(3, np.int32), impact_speed=np.ones(3),
+        rest_time=np.full(3, np.inf), pinch_time=np.array([np.inf, np.inf, 5e-3]),
+        carry_time=np.array([0.0, 1e-4, 0.0]), iterations=np.ones(3, np.int32))
+    orbit = Orbit(t0 + np.array([0.0, 0.2, 0.21, 0.22]), states, info, model)
+    imp = deflector_impacts(orbit)
+    t1 = t0 + (yd + D) / g
+    np.testing.assert_allclose(imp.times, [t1, t1 + 2 * a2 * D / g,
+                                           t1 + 2 * a2 * D / g + 2 * a2**2 * D / g], rtol=1e-13)
+    np.testing.assert_allclose(imp.speeds, [D, a2 * D, a2**2 * D], rtol=1e-13)
+    np.testing.assert_array_equal(imp.legs, [0, 0, 0])
+    assert imp.covered == pytest.approx(imp0 / (imp0 + 1.0), rel=1e-13)

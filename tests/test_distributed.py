@@ -45,6 +45,175 @@ def test_blocks_tile_the_items_in_process_order():
             assert max(sizes) - min(sizes) <= 1
 
 
+# ------------------------------------ several processes and devices, simulated in-process
+
+
+def test_block_offsets_by_hand_and_against_a_direct_enumeration():
+    # by hand: [r n / p, (r + 1) n / p) rounded down, so the longer blocks come last
+    assert [distributed.block(10, 4, r) for r in range(4)] == [
+        slice(0, 2), slice(2, 5), slice(5, 7), slice(7, 10)]
+    assert [distributed.block(3, 5, r) for r in range(5)] == [
+        slice(0, 0), slice(0, 1), slice(1, 1), slice(1, 2), slice(2, 3)]
+    assert distributed.block(7, 1, 0) == slice(0, 7)
+    # every (n, p) up to 40 x 12 (all residues of n mod p, n < p included; ~0.1 s): each
+    # item is in exactly one block, and that block is the closed form of its owner, the
+    # largest r with floor(r n / p) <= i, i.e. r < (i + 1) p / n: r = ((i + 1) p - 1) // n
+    for n in range(41):
+        for p in range(1, 13):
+            owner = np.full(n, -1)
+            for r in range(p):
+                b = distributed.block(n, p, r)
+                assert b.step is None and 0 <= b.start <= b.stop <= n
+                mine = np.arange(n)[b]
+                assert np.all(owner[mine] == -1)
+                owner[mine] = r
+            np.testing.assert_array_equal(owner, ((np.arange(n) + 1) * p - 1) // n)
+
+
+class _FakeJax:
+    """Stands for the jax module inside vibrojax.distributed: ``p`` processes whose index
+    is the calling thread's, and fake local devices (device_put leaves arrays as they are);
+    everything else is jax's own."""
+
+    def __init__(self, p, devices=("cpu0",)):
+        import threading
+
+        self.p, self.devices, self.local = p, list(devices), threading.local()
+
+    def process_count(self):
+        return self.p
+
+    def process_index(self):
+        return self.local.rank
+
+    def local_devices(self):
+        return self.devices
+
+    def device_put(self, x, device):
+        return x
+
+    def __getattr__(self, name):
+        import jax
+
+        return getattr(jax, name)
+
+
+def _run_processes(monkeypatch, p, work, devices=("cpu0",)):
+    """``work()`` in ``p`` threads, each one "process" of a p-process run: the all-gather is
+    a barrier that stacks what each process gives (the arrays must have equal shapes, as
+    for JAX's process_allgather, tiled=False). Returns the p results in process order."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    fake = _FakeJax(p, devices)
+    slots = [None] * p
+    barrier = threading.Barrier(p, timeout=30)
+
+    def allgather(x):
+        slots[fake.local.rank] = np.asarray(x)
+        barrier.wait()
+        shapes = {s.shape for s in slots}
+        assert len(shapes) == 1, f"process_allgather needs equal shapes, got {shapes}"
+        out = np.stack(slots)
+        barrier.wait()
+        return out
+
+    monkeypatch.setattr(distributed, "jax", fake)
+    monkeypatch.setattr(distributed, "_allgather", allgather)
+
+    def as_rank(r):
+        fake.local.rank = r
+        return work()
+
+    with ThreadPoolExecutor(p) as pool:
+        return list(pool.map(as_rank, range(p)))
+
+
+def test_share_is_this_process_block(monkeypatch):
+    # three processes, 10 items: by hand [0, 3), [3, 6), [6, 10)
+    got = _run_processes(monkeypatch, 3, lambda: distributed.share(10))
+    assert got == [slice(0, 3), slice(3, 6), slice(6, 10)]
+    got = _run_processes(monkeypatch, 4, lambda: distributed.share(2))
+    assert got == [slice(0, 0), slice(0, 1), slice(1, 1), slice(1, 2)]
+
+
+def test_gathers_over_simulated_processes(monkeypatch):
+    # three processes holding 2, 0 and 3 rows: every process gets the rows in process
+    # order (the empty one included: padding to equal shapes); sums and ORs elementwise
+    rows = {0: np.array([[1, 2], [3, 4]]), 1: np.zeros((0, 2), int), 2: np.array([[5, 6],
+                                                                                 [7, 8],
+                                                                                 [9, 10]])}
+
+    def work():
+        r = distributed.jax.process_index()
+        return (distributed.gather_concat(rows[r]),
+                distributed.gather_sum(np.array([r, 10 * r], np.int64)),
+                distributed.gather_any(np.array([r == 1, False, r >= 0])),
+                distributed.gather_concat(np.zeros((0, 3))))
+
+    for cat, tot, anyv, empty in _run_processes(monkeypatch, 3, work):
+        np.testing.assert_array_equal(cat, np.concatenate([rows[0], rows[2]]))
+        assert cat.dtype == rows[0].dtype
+        np.testing.assert_array_equal(tot, [0 + 1 + 2, 0 + 10 + 20])
+        np.testing.assert_array_equal(anyv, [True, False, True])
+        assert empty.shape == (0, 3)
+
+
+def test_split_map_over_simulated_processes_and_devices(monkeypatch):
+    # 7 items over 2 processes ([0, 3), [3, 7)) with 2 devices each: the device parts of
+    # process 1 must start at its block's offset 3 ([3, 5), [5, 7)), not at 0; every
+    # process gets the whole result in item order
+    import threading
+
+    calls, lock = [], threading.Lock()
+
+    def fn(items, device=None):
+        with lock:
+            calls.append((distributed.jax.process_index(), items.start, items.stop, device))
+        x = np.arange(items.start, items.stop)
+        return {"x": x * 10, "y": np.stack([x, -x], axis=1)}
+
+    want = fn(slice(0, 7))
+    calls.clear()
+    for devices in (False, True):
+        out = _run_processes(monkeypatch, 2, lambda d=devices: distributed.split_map(
+            fn, 7, devices=d), devices=("d0", "d1"))
+        for res in out:
+            np.testing.assert_array_equal(np.asarray(res["x"]), want["x"])
+            np.testing.assert_array_equal(np.asarray(res["y"]), want["y"])
+    assert sorted(calls) == sorted([(0, 0, 3, None), (1, 3, 7, None),
+                                    (0, 0, 1, "d0"), (0, 1, 3, "d1"),
+                                    (1, 3, 5, "d0"), (1, 5, 7, "d1")])
+    # more processes than items: the empty ones run fn on the first item and drop it
+    calls.clear()
+    out = _run_processes(monkeypatch, 3, lambda: distributed.split_map(fn, 2))
+    for res in out:
+        np.testing.assert_array_equal(np.asarray(res["x"]), [0, 10])
+    assert sorted(calls) == [(0, 0, 1, None), (1, 0, 1, None), (2, 1, 2, None)]
+
+
+def test_over_devices_offsets_the_device_blocks_by_the_part(monkeypatch):
+    # the part [5, 12) on 3 devices: blocks of 7 by hand [0, 2), [2, 4), [4, 7), so
+    # [5, 7) on d0, [7, 9) on d1, [9, 12) on d2 (the last one dispatched first); 2 items
+    # on 3 devices use 2 of them; 1 item runs on device None
+    monkeypatch.setattr(distributed, "jax", _FakeJax(1, ("d0", "d1", "d2")))
+    calls = []
+
+    def fn(items, device):
+        calls.append((items.start, items.stop, device))
+        return np.arange(items.start, items.stop) ** 2
+
+    np.testing.assert_array_equal(distributed._over_devices(fn, slice(5, 12)),
+                                  np.arange(5, 12) ** 2)
+    assert calls == [(9, 12, "d2"), (7, 9, "d1"), (5, 7, "d0")]
+    calls.clear()
+    np.testing.assert_array_equal(distributed._over_devices(fn, slice(3, 5)), [9, 16])
+    assert calls == [(4, 5, "d1"), (3, 4, "d0")]
+    calls.clear()
+    np.testing.assert_array_equal(distributed._over_devices(fn, slice(8, 9)), [64])
+    assert calls == [(8, 9, None)]
+
+
 def test_side_by_side_runs_the_calls_at_once_and_keeps_their_order():
     import threading
 
@@ -76,6 +245,7 @@ def test_one_process_run_is_the_identity():
     assert np.array_equal(distributed.split_map(lambda s: x[s] * 2, 5), 2 * x)
 
 
+@pytest.mark.slow
 def test_two_processes_give_the_one_process_results(one_and_two):
     one, two = one_and_two
     assert int(one["processes"]) == 1 and int(two["processes"]) == 2
@@ -90,6 +260,7 @@ def test_two_processes_give_the_one_process_results(one_and_two):
         np.testing.assert_array_equal(one[k], two[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_checkpoint_survives_all_processes_killed(tmp_path, one_and_two):
     stem = tmp_path / "ck"
     killed = _run(2, "resume", tmp_path / "x.npz", stem, 8, "kill")

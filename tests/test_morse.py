@@ -1,12 +1,14 @@
 """Morse graphs of box graphs (vibrojax.morse) against brute-force references."""
 
 import json
+import math
 
 import jax.numpy as jnp
 import matplotlib
 import numpy as np
 import pytest
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from helpers import UNIT, logistic, tent
 
 import vibrojax
@@ -361,6 +363,203 @@ def test_bad_input_and_empty():
     E = vibrojax.TransferOperator(vibrojax.BoxSet(UNIT, 3, []), sp.csr_matrix((0, 0)),
                                   np.zeros(0, dtype=np.int64))
     assert len(morse_graph(E)) == 0
+
+
+# ------------------------------------------- escape with uneven test points, hand-checked
+
+
+def dense_escapes(C, k, sets) -> np.ndarray:
+    """Reference for MorseGraph.escape: 1 - spectral radius (max |eigenvalue|, numpy's
+    dense eigvals) of Q_aa = C_aa / k_a, each row divided by its own box's test points
+    (so mass that leaves the collection counts as escaped)."""
+    C = C.toarray() if sp.issparse(C) else np.asarray(C)
+    k = np.asarray(k, dtype=np.float64)
+    return np.array([1.0 - np.abs(np.linalg.eigvals(C[np.ix_(a, a)] / k[a][:, None])).max()
+                     for a in sets])
+
+
+def uneven_operator():
+    """16 boxes, test points per box from 4 to 20, mass leaving the collection:
+
+    - A = {0, 1}: 0 -> 1 keeps 4/10, 1 -> 0 keeps 4/20 (the same inner count 4, different
+      ratios); lambda^2 = 0.4 * 0.2, escape 1 - sqrt(0.08); 1 also feeds transient 2 -> 3;
+    - B = {3, 4}: ratios 2/8 = 1/4 = 0.25 on both rows (equal ratios, unequal counts):
+      lambda = 0.25 exactly, escape 0.75; both rows feed C;
+    - C = {5}: self-loop 3 of 7 test points, 2 more to transient 6, 2 leave the
+      collection: escape 4/7 (not 2/5, the loss within the kept mass only);
+    - D = {7, 8, 9}: 7 -> 8 (6/10), 8 -> 9 (6/12), 9 -> 7 (3/9), chord 8 -> 7 (4/12);
+      det(lambda I - Q) = lambda^3 - q78 q87 lambda - q78 q89 q97 = lambda^3 - 0.2 lambda -
+      0.1 (the two cycles' products), escape 1 - its largest real root; 9 feeds dead end 10.
+    """
+    k = np.array([10, 20, 5, 8, 4, 7, 3, 10, 12, 9, 6, 1, 1, 1, 1, 1])
+    C = np.zeros((16, 16), dtype=np.int64)
+    for i, j, c in [(0, 1, 4), (1, 0, 4), (1, 2, 6), (2, 3, 5), (3, 4, 2), (3, 5, 6),
+                    (4, 3, 1), (4, 5, 3), (5, 5, 3), (5, 6, 2), (7, 8, 6), (8, 9, 6),
+                    (9, 7, 3), (8, 7, 4), (9, 10, 5)]:
+        C[i, j] = c
+    return C, k
+
+
+def test_escape_of_hand_built_sets_with_uneven_test_points():
+    # 16 boxes, four sets of 1-3 boxes: each escape by hand (see uneven_operator), and all
+    # against the dense eigensolve; every path of _escapes is met (a single box, equal row
+    # ratios with unequal counts, equal counts with unequal ratios, a chord)
+    C, k = uneven_operator()
+    T = operator(C, k, 4)
+    lam_d = np.roots([1.0, 0.0, -0.2, -0.1]).real.max()
+    want = [1 - math.sqrt(0.4 * 0.2), 0.75, 4 / 7, 1 - lam_d]
+    for method in METHODS:
+        M = morse_graph(T, method=method)
+        assert [a.tolist() for a in M.sets] == [[0, 1], [3, 4], [5], [7, 8, 9]]
+        assert M.edges == [(0, 1), (1, 2)] and M.reach[0, 2]
+        np.testing.assert_allclose(M.escape, want, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(M.escape, dense_escapes(C, k, M.sets), rtol=0, atol=1e-13)
+    assert abs(lam_d - 0.6044) < 1e-3  # the cubic's root, as a sanity check of the hand value
+    # what the user reads: to_dict's escapes are the same numbers, in the sets' order
+    np.testing.assert_allclose(M.to_dict()["escape"], want, atol=1e-13)
+    assert M.to_dict()["sizes"] == [2, 2, 1, 3]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_escape_of_random_digraphs_with_uneven_test_points(seed):
+    # random box graphs (50-300 boxes, sets of 1 to ~dozens of boxes) whose boxes have
+    # 0-4 test points more than they keep, against the dense eigensolve of each brute-force
+    # set; three seeds give ~40 sets with every path of _escapes (well under a second)
+    rng = np.random.default_rng(100 + seed)
+    n = int(rng.integers(50, 301))
+    deg = rng.poisson(1.3, n)
+    src = np.repeat(np.arange(n), deg)
+    dst = np.clip(src + rng.integers(-3, 4, src.size), 0, n - 1)
+    loops = np.flatnonzero(rng.random(n) < 0.2)
+    src, dst = np.r_[src, loops], np.r_[dst, loops]
+    C = sp.coo_matrix((rng.integers(1, 6, src.size), (src, dst)), shape=(n, n)).tocsr()
+    C.sum_duplicates()
+    kept = np.asarray(C.sum(axis=1)).ravel()
+    k = np.maximum(kept + rng.integers(0, 5, n), 1)
+    T = operator(C, k, 9, np.arange(n))
+    M = morse_graph(T)
+    sets, _ = brute_morse(C.toarray() > 0)
+    assert [a.tolist() for a in M.sets] == [a.tolist() for a in sets]
+    assert sum(a.size > 1 for a in sets) >= 3 and sum(a.size == 1 for a in sets) >= 3
+    np.testing.assert_allclose(M.escape, dense_escapes(C, k, sets), rtol=0, atol=1e-12)
+
+
+def perron_by_bisection(Q: sp.spmatrix, steps: int = 60) -> float:
+    """Perron root of an irreducible non-negative Q by bisection on the M-matrix test:
+    lambda > rho(Q) iff the solution of (lambda I - Q) x = 1 is positive (then
+    max (Q x)_i / x_i < lambda; below rho no positive solution exists). Starts from the
+    row-sum bracket; one sparse solve per step (a method unlike Noda's shifted iteration,
+    and no dense eigensolve, which a loaded machine's threaded BLAS makes slow at 300)."""
+    Q = sp.csc_matrix(Q)
+    rows = np.asarray(Q.sum(axis=1)).ravel()
+    lo, hi = float(rows.min()), float(rows.max())
+    eye = sp.identity(Q.shape[0], format="csc")
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        x = spla.spsolve(mid * eye - Q, np.ones(Q.shape[0]))
+        lo, hi = (lo, mid) if np.all(x > 0) else (mid, hi)
+    return 0.5 * (lo + hi)
+
+
+def test_escape_of_a_large_set_with_uneven_test_points():
+    # 300 boxes (above DENSE_MAX: Noda's iteration) on a cycle with chords, each box with
+    # its own number of test points (some leave the collection), against the Perron root by
+    # bisection (60 sparse solves of 300 unknowns: ~0.1 s)
+    rng = np.random.default_rng(11)
+    n = 300
+    i = np.arange(n)
+    C = sp.csr_matrix((np.r_[rng.integers(50, 100, n), rng.integers(1, 40, n)],
+                       (np.r_[i, i], np.r_[(i + 1) % n, (i + 7) % n])), shape=(n, n))
+    k = np.asarray(C.sum(axis=1)).ravel() + rng.integers(0, 60, n)
+    M = morse_graph(operator(C, k, 9, np.arange(n)))
+    assert len(M) == 1 and M.sets[0].size == n
+    lam = perron_by_bisection(sp.diags(1.0 / k) @ C)
+    assert M.escape[0] == pytest.approx(1 - lam, abs=1e-12)
+    assert 0.05 < M.escape[0] < 0.5  # the mass leaving the collection does count
+
+
+def test_unconverged_escape_is_nan_and_none_in_the_summary(monkeypatch):
+    # one Noda iteration cannot close the bracket on the 300-box set: the escape is NaN
+    # (with a warning) and to_dict reports it as None, the other sets' escapes unchanged
+    from vibrojax import morse
+
+    monkeypatch.setattr(morse, "NODA_ITERATIONS", 1)
+    rng = np.random.default_rng(11)
+    n = 300
+    i = np.arange(n)
+    C = sp.lil_matrix((512, 512), dtype=np.int64)
+    C[i, (i + 1) % n] = rng.integers(50, 100, n)
+    C[i, (i + 7) % n] = rng.integers(1, 40, n)
+    C[400, 400] = 3  # a second set: a single box keeping 3 of its 4 test points
+    k = np.full(512, 4)
+    k[:n] = np.asarray(C.sum(axis=1)).ravel()[:n] + 10
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        M = morse_graph(operator(C.tocsr(), k, 9))
+    assert np.isnan(M.escape[0]) and M.escape[1] == 0.25
+    assert json.loads(json.dumps(M.to_dict()))["escape"] == [None, 0.25]
+
+
+# ---------------------------------------------------- the MorseGraph's methods, by hand
+
+
+def diamond_operator():
+    """8 boxes of [0, 1): A = {0} -> B = {1, 2} -> (transient 3) -> C = {4} <- D =
+    {5, 6, 7}. Hasse edges A -> B, B -> C, D -> C; layers A 0, B 1, D 0, C 2 (its
+    longest path from a source, through B, not the shorter one from D)."""
+    C = np.zeros((8, 8), dtype=np.int64)
+    for i, j in [(0, 0), (0, 1), (1, 2), (2, 1), (2, 3), (3, 4), (4, 4), (5, 6), (6, 7),
+                 (7, 5), (5, 4)]:
+        C[i, j] = 1
+    return operator(C, 4, 3)
+
+
+def test_sizes_layers_boxes_and_colours_of_a_hand_built_graph():
+    M = morse_graph(diamond_operator())
+    assert len(M) == 4 and [a.tolist() for a in M.sets] == [[0], [1, 2], [4], [5, 6, 7]]
+    assert M.edges == [(0, 1), (1, 2), (3, 2)]
+    np.testing.assert_array_equal(M.sizes, [1, 2, 1, 3])
+    np.testing.assert_array_equal(M.layers(), [0, 1, 2, 0])
+    np.testing.assert_array_equal(M.attracting, [2])
+    np.testing.assert_array_equal(M.repelling, [0, 3])
+    assert repr(M) == "MorseGraph(4 sets over 8 boxes, 3 edges, attracting=[2])"
+    for a, keys in enumerate([[0], [1, 2], [4], [5, 6, 7]]):  # full grid: key = index
+        assert M.set_boxes(a).keys.tolist() == keys and M.set_boxes(a).depth == 3
+    for bad in (-1, 4):
+        with pytest.raises(ValueError, match="out of range"):
+            M.set_boxes(bad)
+    # colours: tab10's a-th colour, the non-attracting sets' paled towards white
+    tab = np.array([matplotlib.colormaps["tab10"](a) for a in range(4)])
+    want = tab.copy()
+    want[[0, 1, 3], :3] = 0.6 + 0.4 * tab[[0, 1, 3], :3]
+    np.testing.assert_allclose(M.colors(), want, atol=1e-15)
+
+
+def test_plot_and_plot_sets_of_a_hand_built_graph():
+    import matplotlib.pyplot as plt
+
+    M = morse_graph(diamond_operator())
+    _, ax = plt.subplots()
+    M.plot(ax=ax)
+    # layer 0 holds A and D side by side, B one layer down, C two
+    labels = {t.get_text(): t.get_position() for t in ax.texts if t.get_text()}
+    assert labels == {"0: 1": (-0.5, 0), "1: 2": (0, -1), "2: 1": (0, -2), "3: 3": (0.5, 0)}
+    arrows = sorted((tuple(t.xyann), tuple(t.xy)) for t in ax.texts if not t.get_text())
+    assert arrows == sorted([((-0.5, 0), (0, -1)), ((0, -1), (0, -2)), ((0.5, 0), (0, -2))])
+    assert ax.get_title() == "Morse graph: 4 sets, 3 edges"
+    # 1-D plot_sets: set a's boxes as [lo, lo + 1/8] x [a - 0.4, a + 0.4], the attracting
+    # set drawn last, each in its node's colour
+    _, ax = plt.subplots()
+    M.plot_sets(ax=ax)
+    (pc,) = ax.collections
+    rects = [(p.vertices[:4].min(axis=0), p.vertices[:4].max(axis=0)) for p in pc.get_paths()]
+    order = [(0, 0), (1, 1), (1, 2), (3, 5), (3, 6), (3, 7), (2, 4)]  # (set, box)
+    assert len(rects) == len(order)
+    for (lo, hi), (a, box) in zip(rects, order, strict=True):
+        np.testing.assert_allclose(lo, [box / 8, a - 0.4], atol=1e-12)
+        np.testing.assert_allclose(hi, [(box + 1) / 8, a + 0.4], atol=1e-12)
+    np.testing.assert_allclose(pc.get_facecolors(), M.colors()[[a for a, _ in order]],
+                               atol=1e-12)
+    plt.close("all")
 
 
 def sine_drift(m):

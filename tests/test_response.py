@@ -390,6 +390,7 @@ def test_randomized_gradient_agrees_with_the_closed_form_on_a_smooth_map():
     np.testing.assert_allclose(r.measure, r0.measure, rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_randomized_gradient_sees_the_jump_the_pathwise_one_misses():
     """T_c is flat in c except at the jump x = c, so the pathwise gradient is exactly 0 while
     the stationary average moves: mass crosses the jump. Reference: central differences of
@@ -527,3 +528,79 @@ def _cost_table(repeats=9):
 
 if __name__ == "__main__":
     _cost_table()
+
+
+# ------------------------------------------- escape and gradient of a map with a closed form
+
+
+def to_point(z, th):
+    """States below 1/2 map to the point c, the others to 1/2: each row of P is the kick's
+    distribution about c or about 1/2 (which keeps all its mass)."""
+    return jnp.zeros_like(z) + jnp.where(z < 0.5, th["c"], 0.5)
+
+
+def identity_obs(z, th):
+    return z[0]
+
+
+def constant_map_closed_form(c=0.02, depth=5, R=3.0):
+    """to_point on [0, 1) (not periodic), 2^depth boxes, kick sigma = one box width h: the
+    rows of the boxes below 1/2 are q_j / kept, q_j = int over box j of the kick density
+    about c; the boxes that hold that mass lie below 1/2, so they are the one closed class,
+    pi = q / kept (the boxes about 1/2 are transient: the ones below 1/2 send their mass
+    to c), and the escape per step in stationarity is that of a box below 1/2 (the mass
+    kicked below 0), 1 - kept = 1 - int_{-c/h}^R p, while half the boxes lose nothing (so
+    the average over boxes is not the escape). The mean
+    of a(z) = z is sum_j pi_j x_j (box centres), and its derivative in c follows from
+    d q_j / dc = (p(u_lo) - p(u_hi)) / h (Leibniz); p and the integrals by scipy
+    quadrature of the kick density (independent of the package's kernel). Returns
+    (boxes, escape, pi, mean, grad)."""
+    boxes = vj.BoxGrid([0.0], [1.0]).full(depth)
+    h = 1.0 / 2**depth
+    p = kick_density(R)
+    lo = np.arange(2**depth) * h
+    u_lo, u_hi = np.clip((lo - c) / h, -R, R), np.clip((lo + h - c) / h, -R, R)
+    q = np.array([integrate.quad(p, a, b, epsabs=1e-14)[0] if b > a else 0.0
+                  for a, b in zip(u_lo, u_hi, strict=True)])
+    kept = integrate.quad(p, -c / h, R, epsabs=1e-14)[0]
+    assert q.sum() == pytest.approx(kept, abs=1e-12) and 0.2 < 1 - kept < 0.4
+    pi = q / kept
+    x = lo + h / 2
+
+    def edge(u):  # the density, 0 outside [-R, R]
+        return p(u) if abs(u) < R else 0.0
+
+    dq = np.array([(edge(a) - edge(b)) / h for a, b in zip((lo - c) / h, (lo + h - c) / h,
+                                                           strict=True)])
+    grad = x @ (dq * kept - q * edge(-c / h) / h) / kept**2
+    assert abs(grad) > 0.3  # the mean moves about half as fast as c: mass lost at 0
+    return boxes, 1 - kept, pi, x @ pi, grad
+
+
+def test_escape_without_gradient_of_a_constant_map_in_closed_form():
+    """linear_response without a gradient on to_point (constant_map_closed_form): escape,
+    measure and mean (32 boxes x 16 points: few, yet both kinds of row, the leaking and the
+    closed; ~2 s, mostly the kernel's compile, no vjp)."""
+    boxes, escape, pi, mean, _ = constant_map_closed_form()
+    r = linear_response(to_point, {"c": 0.02}, boxes, identity_obs, points=vj.UniformGrid(16),
+                        smoothing=1.0, gradient=False)
+    assert r.escape == pytest.approx(escape, abs=1e-12)
+    assert r.mean == pytest.approx(mean, abs=1e-12)
+    np.testing.assert_allclose(r.measure, pi, atol=1e-12)
+
+
+def test_randomized_escape_and_gradient_of_a_constant_map_in_closed_form():
+    """The randomized-parameter estimator on the constant map (constant_map_closed_form)
+    reports the noise-free chain's escape (the mass its K own test points lose, not the
+    ghost images'), measure and mean; its gradient agrees with the closed form within 4 of
+    its standard errors, which are small enough to tell it from 0 (32 x 16 points; only
+    the 4 boxes that hold mass contribute, so ~17 %; over 20 seeds the estimates averaged
+    to the closed form within their spread)."""
+    boxes, escape, pi, mean, grad = constant_map_closed_form()
+    r = linear_response(to_point, {"c": 0.02}, boxes, identity_obs, points=vj.UniformGrid(16),
+                        smoothing=1.0, parameter_smoothing={"c": 1e-3})
+    assert r.escape == pytest.approx(escape, abs=1e-12)
+    assert r.mean == pytest.approx(mean, abs=1e-12)
+    np.testing.assert_allclose(r.measure, pi, atol=1e-12)
+    assert r.grad_stderr["c"] < 0.25 * abs(grad)
+    assert abs(r.grad["c"] - grad) < 4 * r.grad_stderr["c"]

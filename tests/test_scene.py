@@ -276,6 +276,7 @@ def test_free_mass_performance_example(runs):
     assert 0 <= f["value"] <= 1 and f["ci95"][0] <= f["value"] <= f["ci95"][1]
 
 
+@pytest.mark.slow
 def test_free_mass_time_series_example(runs):
     res, out = runs("free_mass_time_series")
     _files(res, out, "time_series.png")
@@ -318,6 +319,7 @@ def test_fixed_oscillator_sensitivity_example(runs):
         assert g == pytest.approx(r["finite_differences"][k], rel=1e-5), k
 
 
+@pytest.mark.slow
 def test_free_mass_sensitivity_example(tmp_path):
     """The drill's impulse-rate gradient (randomized parameters) against the momentum
     identity of physics.md: d/d(preload, gravity, alpha2) = (mu, 1 + mu, 0) exactly. At the
@@ -368,3 +370,148 @@ def test_fixed_oscillator_basins_and_performance(tmp_path):
     assert p["momentum_residual_max"] < 1e-9
     assert p["impact_rate_per_s"]["value"] > 0
     assert p["plunger_impulse_rate_N_per_kg"]["value"] < 0
+
+
+# ------------------------------------------- the user-facing numbers, on hand-made input
+
+
+def _window(**over):
+    """Four orbits' window sums (no map run): times 1, 2, 0 and 1 s (the third window is
+    empty: it counts as an orbit but not in the rates), impulses 2, 6, 0, 4 m/s, ..."""
+    w = {"time": np.array([1.0, 2.0, 0.0, 1.0]), "steps": np.array([10.0, 30.0, 0.0, 20.0]),
+         "impulse": np.array([2.0, 6.0, 0.0, 4.0]), "energy": np.array([1.0, 1.0, 0.0, 2.0]),
+         "hits": np.array([5.0, 5.0, 0.0, 10.0]), "plunger_impulse": np.zeros(4),
+         "rested": np.array([False, True, True, False]),
+         "failed": np.array([False, False, False, True]),
+         "momentum_residual": np.array([1e-12, np.nan, 3e-12, 2e-12]), "seconds": 0.25}
+    w.update(over)
+    return S.Window(**w)
+
+
+def _wilson_by_hand(k, n, z=1.96):
+    p = k / n
+    c = (p + z * z / (2 * n)) / (1 + z * z / n)
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return [c - h, c + h]
+
+
+def test_ensemble_rates_of_a_hand_made_window():
+    # ratios of sums over the three orbits with a window (4 s): 60 contacts, 12 m/s, 4 J/kg
+    # and 20 hits; SI rates are the per-kg ones times the 3 g ball, intervals included
+    r = S.ensemble_rates(_window(), 3e-3)
+    for key, value in (("impact_rate_per_s", 15.0), ("impulse_rate_N_per_kg", 3.0),
+                       ("energy_rate_W_per_kg", 1.0), ("deflector_hit_rate_per_s", 5.0)):
+        assert r[key]["value"] == pytest.approx(value, rel=1e-14) and r[key]["orbits"] == 3
+        lo, hi = r[key]["ci95"]
+        assert lo < value < hi
+    for si, per_kg in (("impulse_rate_N", "impulse_rate_N_per_kg"),
+                       ("energy_rate_W", "energy_rate_W_per_kg")):
+        assert r[si]["value"] == pytest.approx(3e-3 * r[per_kg]["value"], rel=1e-14)
+        np.testing.assert_allclose(r[si]["ci95"], 3e-3 * np.array(r[per_kg]["ci95"]),
+                                   rtol=1e-14)
+        assert r[si]["orbits"] == 3
+    assert "plunger_impulse_rate_N_per_kg" not in r  # the free oscillator has none
+    assert r["orbits"] == 4 and r["failed_orbits"] == 1
+    assert r["rested_fraction"]["value"] == 0.5
+    np.testing.assert_allclose(r["rested_fraction"]["ci95"], _wilson_by_hand(2, 4), rtol=1e-14)
+    assert r["mean_window_s"] == 1.0 and r["mean_window_steps"] == 15.0
+    assert r["momentum_residual_max"] == 3e-12  # the NaN (no window) left out
+    assert r["loop_seconds"] == 0.25
+    # the fixed oscillator's plunger impulse (-4 m/s over 4 s) gets its own rate
+    p = S.ensemble_rates(_window(plunger_impulse=np.array([-1.0, -2.0, 0.0, -1.0])), 3e-3)
+    assert p["plunger_impulse_rate_N_per_kg"]["value"] == pytest.approx(-1.0, rel=1e-14)
+    # no orbit with a window: no rates, and None (not 0) in the SI ones too
+    e = S.ensemble_rates(_window(time=np.zeros(4), momentum_residual=np.full(4, np.nan)), 3e-3)
+    assert e["impulse_rate_N"] == {"value": None, "ci95": [None, None], "orbits": 0}
+    assert e["momentum_residual_max"] is None and e["mean_window_s"] == 0.0
+
+
+def test_rod_rates_of_hand_made_rows():
+    # three two-way rows (3 s, 60 contacts, 12 blows, 0.8 J and 0.04 N s into the rock,
+    # 2 J of blows, 0.6 s of wall time); the third orbit struck nothing
+    rows = [{"time": 0.5, "steps": 10, "blows": 4, "rock_energy": 0.2, "rock_impulse": 0.01,
+             "ball_energy": 1.0, "restitution": 0.3, "seconds": 0.1},
+            {"time": 1.5, "steps": 20, "blows": 8, "rock_energy": 0.6, "rock_impulse": 0.03,
+             "ball_energy": 1.0, "restitution": 0.5, "seconds": 0.3},
+            {"time": 1.0, "steps": 30, "blows": 0, "rock_energy": 0.0, "rock_impulse": 0.0,
+             "ball_energy": 0.0, "restitution": math.nan, "seconds": 0.2}]
+    r = S.rod_rates(rows)
+    for key, value, orbits in (("impact_rate_per_s", 20.0, 3), ("blow_rate_per_s", 4.0, 3),
+                               ("rock_power_W", 0.8 / 3, 3), ("rock_impulse_rate_N", 0.04 / 3, 3),
+                               ("rock_fraction_per_blow", 0.4, 2)):  # 0.8 J of 2 J of blows
+        assert r[key]["value"] == pytest.approx(value, rel=1e-13), key
+        assert r[key]["orbits"] == orbits, key
+    assert r["orbits"] == 3 and r["mean_window_s"] == pytest.approx(1.0, rel=1e-15)
+    assert r["steps_per_s_sequential"] == pytest.approx(100.0, rel=1e-13)
+    assert r["restitution"]["mean"] == pytest.approx(0.4, rel=1e-14)
+    assert r["restitution"]["n"] == 2
+    # one-way rows carry no restitution
+    one = S.rod_rates([{k: v for k, v in row.items() if k != "restitution"} for row in rows])
+    assert "restitution" not in one and one["blow_rate_per_s"]["value"] == pytest.approx(4.0)
+
+
+def _orbit(n, **info):
+    """An orbit of n steps (no map run): times 0, 1, ..., states numbered by step, and
+    ImpactInfo arrays of length n that say nothing but what is given."""
+    from vibrojax.models.free_mass import FreeMassDrill, ImpactInfo
+    from vibrojax.simulate import Orbit
+
+    base = {f: np.zeros(n) for f in ImpactInfo._fields}
+    base.update(rest_time=np.full(n, np.inf), pinch_time=np.full(n, np.inf),
+                status=np.zeros(n, np.int32), flight_time=np.arange(n) + 0.5)
+    for k, v in info.items():
+        base[k] = base[k].copy()
+        for i, x in v.items():
+            base[k][i] = x
+    states = np.repeat(np.arange(n + 1.0)[:, None], 4, axis=1)
+    return Orbit(np.arange(n + 1.0), states, ImpactInfo(**base), FreeMassDrill())
+
+
+def test_bouncing_part_stops_before_the_first_rest():
+    from vibrojax.models.free_mass import Status
+
+    cases = [({}, 8),  # never at rest: the whole orbit
+             ({"rest_time": {3: 1e-4}}, 3),  # at rest in step 3: steps 0-2 kept
+             ({"pinch_time": {5: 2e-5}, "rest_time": {6: 0.0}}, 5),
+             ({"status": {4: Status.LANDED, 6: Status.PINCH}}, 4),
+             ({"status": {2: Status.STICKING, 3: Status.PINCH}}, 3),  # sticking is not rest
+             ({"rest_time": {0: 0.0}}, 1)]  # at rest at once: one step is kept
+    for info, k in cases:
+        orbit = _orbit(8, **info)
+        b = S.bouncing_part(orbit)
+        assert len(b) == k, info
+        np.testing.assert_array_equal(b.times, np.arange(k + 1.0))
+        np.testing.assert_array_equal(b.states[:, 0], np.arange(k + 1.0))
+        np.testing.assert_array_equal(b.info.flight_time, np.arange(k) + 0.5)
+        assert len(b.info.status) == k and b.model is orbit.model
+
+
+def test_to_json_by_hand():
+    v = {"a": np.array([1.0, np.nan, 2.5]), 3: (np.int64(7), np.float32(0.5), -np.inf),
+         "flag": np.bool_(True), "n": np.int32(4), "s": "text", "none": None,
+         "nested": [{"x": float("nan")}, np.array([[1, 2]], np.int64)], "t": True}
+    out = S.to_json(v)
+    assert out == {"a": [1.0, None, 2.5], "3": [7, 0.5, None], "flag": True, "n": 4,
+                   "s": "text", "none": None, "nested": [{"x": None}, [[1, 2]]], "t": True}
+    assert type(out["flag"]) is bool and type(out["t"]) is bool
+    assert type(out["n"]) is int and type(out["3"][0]) is int and type(out["3"][1]) is float
+    assert json.loads(json.dumps(out, allow_nan=False)) == out
+
+
+def test_build_models_puts_each_parameter_on_its_model():
+    fo = S.build_models(scene(RIGID, {"standoff": 2e-4, "alpha2": 0.6}))
+    assert type(fo["model"]).__name__ == "FixedOscillator"
+    assert fo["model"].standoff == 2e-4 and fo["model"].alpha2 == 0.6
+    assert fo["ball_mass"] == S.DEFAULT_BALL_MASS == 3e-3
+    fm = S.build_models(scene(RIGID, {"mass_ratio": 50.0, "ball_mass": 5e-3}))
+    assert type(fm["model"]).__name__ == "FreeMassDrill"
+    assert fm["model"].mass_ratio == 50.0 and fm["ball_mass"] == 5e-3
+    rod = S.build_models(scene(RIGID + ["rock"], {"mass_ratio": 80.0, "u0": 8e-6,
+                                                  "length": 0.3, "ball_mass": 4e-3}))
+    assert type(rod["model"]).__name__ == "RodDrill"
+    assert rod["model"].length == 0.3 and rod["model"].ball_mass == 4e-3
+    assert rod["model"].n_cells == 200  # the scene's default, not the rod's 400
+    assert rod["drill"].mass_ratio == 80.0 and rod["drill"].u0 == 8e-6
+    assert rod["ball_mass"] == 4e-3
+    n = S.build_models(scene(RIGID + ["rock"], {"n_cells": 50}))
+    assert n["model"].n_cells == 50

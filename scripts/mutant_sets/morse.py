@@ -1,0 +1,91 @@
+"""Mutants of vibrojax/morse.py: the Morse sets' escape (its normalisation by each box's
+test points, the equal-ratio shortcut, the Perron solves) and every MorseGraph method."""
+
+F = "vibrojax/morse.py"
+T = "tests/test_morse.py::"
+HAND = T + "test_escape_of_hand_built_sets_with_uneven_test_points"
+LARGE = T + "test_escape_of_a_large_set_with_uneven_test_points"
+METHODS = T + "test_sizes_layers_boxes_and_colours_of_a_hand_built_graph"
+PLOTS = T + "test_plot_and_plot_sets_of_a_hand_built_graph"
+RANDOM = T + "test_escape_of_random_digraphs_with_uneven_test_points"
+
+MUTANTS = [
+    {"name": "morse-escape-kept-normalised",
+     "breaks": "an even set's escape normalised over the kept mass: mass leaving the "
+               "collection is not counted as escaped",
+     "file": F, "old": "escape[:] = (k[first] - inner[first]) / k[first]",
+     "new": "escape[:] = (T.kept[first] - inner[first]) / T.kept[first]", "tests": (HAND,)},
+    {"name": "morse-escape-perron-kept-normalised",
+     "breaks": "the Perron solve's Q = C / kept instead of C / k (the set's rows over the "
+               "kept mass)",
+     "file": F, "old": "Q = sp.csr_matrix((v[e] / k[r[e]],",
+     "new": "Q = sp.csr_matrix((v[e] / T.kept[r[e]],",
+     "tests": (HAND,)},
+    {"name": "morse-escape-even-by-counts",
+     "breaks": "the exact shortcut taken when the inner counts agree, not the inner ratios "
+               "(sets whose boxes have unequal test points)",
+     "file": F, "old": "owner[inner[members] * k[f] != inner[f] * k[members]]",
+     "new": "owner[inner[members] != inner[f]]", "tests": (HAND,)},
+    {"name": "morse-escape-clip-upper",
+     "breaks": "the Perron root clipped to the smallest inner row ratio on both sides",
+     "file": F, "old": "np.clip(lam, ratio.min(), ratio.max())",
+     "new": "np.clip(lam, ratio.min(), ratio.min())", "tests": (HAND,)},
+    {"name": "morse-escape-set-entries-dropped",
+     "breaks": "an uneven set's matrix loses its last inner transition",
+     "file": F, "old": "e = order[bounds[a] : bounds[a + 1]]",
+     "new": "e = order[bounds[a] : bounds[a + 1] - 1]", "tests": (HAND,)},
+    {"name": "morse-dense-perron-smallest",
+     "breaks": "the dense Perron root taken as the smallest real part of the spectrum",
+     "file": F, "old": "return float(np.linalg.eigvals(Q.toarray()).real.max())",
+     "new": "return float(np.linalg.eigvals(Q.toarray()).real.min())", "tests": (HAND,)},
+    {"name": "morse-noda-shift-lower",
+     "breaks": "Noda's iteration shifted by the lower Collatz-Wielandt bound (sigma I - Q "
+               "no longer a nonsingular M-matrix)",
+     "file": F, "old": "spla.splu(sp.csc_matrix(hi * eye - Qc))",
+     "new": "spla.splu(sp.csc_matrix(lo * eye - Qc))", "tests": (LARGE,)},
+    {"name": "morse-attracting-axis",
+     "breaks": "attracting sets taken as those no set reaches (the repellers)",
+     "file": F, "old": "attracting=np.flatnonzero(~reach.any(axis=1))",
+     "new": "attracting=np.flatnonzero(~reach.any(axis=0))", "tests": (METHODS,)},
+    {"name": "morse-sizes-sorted",
+     "breaks": "MorseGraph.sizes sorted instead of in the sets' order",
+     "file": F, "old": "return np.array([a.size for a in self.sets], dtype=np.int64)",
+     "new": "return np.array(sorted(a.size for a in self.sets), dtype=np.int64)",
+     "tests": (METHODS,)},
+    {"name": "morse-len-boxes",
+     "breaks": "len(MorseGraph) counts boxes instead of Morse sets",
+     "file": F, "old": "return len(self.sets)", "new": "return len(self.boxes)",
+     "tests": (METHODS,)},
+    {"name": "morse-repr-sets-for-boxes",
+     "breaks": "the repr reports the number of sets as the number of boxes",
+     "file": F, "old": "sets over {len(self.boxes)} boxes", "new": "sets over {len(self)} boxes",
+     "tests": (METHODS,)},
+    {"name": "morse-set-boxes-range",
+     "breaks": "set_boxes accepts the index one past the last set",
+     "file": F, "old": "if not 0 <= int(a) < len(self):", "new": "if not 0 <= int(a) <= len(self):",
+     "tests": (METHODS,)},
+    {"name": "morse-layers-shortest-path",
+     "breaks": "a set's layer from its nearest parent, not the longest path from a source",
+     "file": F, "old": "layer[b] = layer[parent[:, b]].max() + 1",
+     "new": "layer[b] = layer[parent[:, b]].min() + 1", "tests": (METHODS,)},
+    {"name": "morse-colors-pale-attractors",
+     "breaks": "the repellers keep their full colour and the attractors are paled",
+     "file": F, "old": "pale[self.attracting] = False", "new": "pale[self.repelling] = False",
+     "tests": (METHODS,)},
+    {"name": "morse-plot-layers-upwards",
+     "breaks": "plot draws the layers upwards (the sources at the bottom)",
+     "file": F, "old": "pos[members, 1] = -h", "new": "pos[members, 1] = h", "tests": (PLOTS,)},
+    {"name": "morse-plot-sets-row-offset",
+     "breaks": "1-D plot_sets draws set a's intervals in the band above row a",
+     "file": F, "old": "lo = np.column_stack([lo[:, 0], np.full(len(lo), a - 0.4)])",
+     "new": "lo = np.column_stack([lo[:, 0], np.full(len(lo), a + 0.4)])", "tests": (PLOTS,)},
+    {"name": "morse-to-dict-nan-escape",
+     "breaks": "to_dict writes an unconverged (NaN) escape as NaN, not null",
+     "file": F, "old": '"escape": [None if not np.isfinite(e) else float(e) for e in self.escape],',
+     "new": '"escape": [float(e) for e in self.escape],',
+     "tests": (T + "test_unconverged_escape_is_nan_and_none_in_the_summary",)},
+    {"name": "morse-explicit-zero-edge",
+     "breaks": "an explicitly stored zero count is taken as an edge of the box graph",
+     "file": F, "old": "if A.nnz and (A.data == 0).any():", "new": "if False:",
+     "tests": (T + "test_explicit_zero_is_no_edge", RANDOM)},
+]

@@ -62,6 +62,7 @@ def _agree(out, ref):
                                    atol=1e-11 * np.median(np.abs(r[np.isfinite(r)])), err_msg=name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mu", [200.0, 2.0])
 def test_chunked_batch_matches_small_batches(mu):
     model = vj.FreeMassDrill(mass_ratio=mu)
@@ -80,6 +81,7 @@ def test_chunked_batch_matches_small_batches(mu):
     np.testing.assert_array_equal(np.asarray(out2[0]).reshape(-1, 4), np.asarray(out[0])[: 2 * CHUNK])
 
 
+@pytest.mark.slow
 def test_chunked_per_lane_models_and_vmap():
     base = vj.FreeMassDrill()
     n = CHUNK + 500
@@ -96,6 +98,7 @@ def test_chunked_per_lane_models_and_vmap():
     np.testing.assert_array_equal(np.asarray(iv.status), np.asarray(ib.status))
 
 
+@pytest.mark.slow
 def test_chunked_derivatives_match_small_batches():
     model = vj.FreeMassDrill()
     n = CHUNK + 9

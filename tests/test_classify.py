@@ -283,6 +283,7 @@ def bouncing():
     return C.drill_lyapunov(MODEL, SEED_Z0, 300)
 
 
+@pytest.mark.slow
 def test_drill_jacobian_through_the_root_finder_matches_richardson_differences(bouncing):
     for z in bouncing.states[40:300:40]:
         J = C.drill_periodic_orbit(MODEL, z, 1, max_iter=0).monodromy  # D f at z, SI
@@ -337,6 +338,7 @@ def symmetric_orbits(p, n, grid=2000):
         return out
 
 
+@pytest.mark.slow
 def test_drill_symmetric_period_one_orbit():
     p = MODEL.to_dict()
     n = 10
@@ -365,6 +367,7 @@ def test_drill_symmetric_period_one_orbit():
     assert np.abs(wrapped(np.array(ref["z"]) - po.state) / SCALE).max() < 1e-9
 
 
+@pytest.mark.slow
 def test_drill_lyapunov_matches_a_renormalised_two_orbit_estimate(bouncing):
     assert bouncing.steps == 300 and not bouncing.nonfinite
     # along the same orbit, propagate a tiny separation d0 with the map itself and

@@ -111,6 +111,7 @@ def test_projected_adam_stops_on_the_bounds_at_a_corner_maximum():
     assert v[-1] == pytest.approx(math.exp(3.0))
 
 
+@pytest.mark.slow
 def test_drill_objective_gradient_matches_central_differences():
     """On a tiny collection (all 64 boxes of the domain at depth 6, 4 test points each) the
     objective's gradient in u (linear_response's reverse pass chained through dθ/du)
@@ -158,6 +159,7 @@ def test_parameter_noise_is_noise_u_in_the_normalised_coordinates():
         assert float(getattr(sig, k)) == 0.0
 
 
+@pytest.mark.slow
 def test_randomized_objective_gradient_on_the_tiny_collection():
     """The default (randomized) gradient on the same tiny collection: the same J (the mean
     is the noise-free chain's), finite standard errors, and noise on the three design

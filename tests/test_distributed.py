@@ -294,6 +294,7 @@ def _initialize(env_update, timeout=3):
                           timeout=120)
 
 
+@pytest.mark.slow
 def test_missing_coordinator_times_out_naming_its_address():
     address = f"127.0.0.1:{launch.free_port()}"
     r = _initialize({distributed.COORDINATOR_ENV: address, distributed.NUM_PROCESSES_ENV: "2",

@@ -129,6 +129,7 @@ def _uniform(T, a):
     return w
 
 
+@pytest.mark.slow
 def test_hopping_regime_meets_the_identity_within_its_rigorous_bound():
     # Ball at rest, oscillator hopping: a map of the release phase (one dimension, so
     # the boxes are fine). There P = mu xdot = -mu u0 Omega sin(phi) is Lipschitz in phi
@@ -151,6 +152,7 @@ def test_hopping_regime_meets_the_identity_within_its_rigorous_bound():
     assert 0.05 < rates["mean_flight_time_s"] < 0.15  # hops of a tenth of a second
 
 
+@pytest.mark.slow
 def test_transient_escape_rate_is_finite(drill):
     model, boxes = drill["model"], drill["boxes"]
     fs = da.box_map(model, absorb_landing=True, observables=False)
@@ -190,6 +192,7 @@ def _cli(*args, cwd, cache):
                           capture_output=True, text=True, timeout=300, check=False)
 
 
+@pytest.mark.slow
 def test_cli_end_to_end(tmp_path):
     out, cache = tmp_path / "cli", tmp_path / "jax_cache"
     r = _cli("attractor", "--depth", "6", "--points", "4", "--chunk", "512", "--out", str(out),

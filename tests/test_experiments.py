@@ -18,6 +18,7 @@ REGIMES = {r.name.lower() for r in Regime}
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 
+@pytest.mark.slow
 def test_mass_study_smoke(tmp_path):
     import mass_study
 
@@ -50,6 +51,7 @@ def test_mass_study_smoke(tmp_path):
             assert not r["energy_rate"][0] < 0.0  # (NaN where no time elapsed)
 
 
+@pytest.mark.slow
 def test_regime_map_smoke(tmp_path):
     import regime_map
 

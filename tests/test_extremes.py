@@ -36,7 +36,7 @@ def _check_orbit(model, z0, n, n_ref=60, t_end=None):
     return orb
 
 
-@pytest.mark.parametrize("mu", [1.0, 10.0, 1e6])
+@pytest.mark.parametrize("mu", [1.0, pytest.param(10.0, marks=pytest.mark.slow), 1e6])
 def test_extreme_mass_ratios(mu):
     model = vj.FreeMassDrill(mass_ratio=mu)
     _check_orbit(model, SEED_Z0, 400)
@@ -131,6 +131,7 @@ def test_pinch_early_exit_is_the_fixed_loop_and_the_reference():
         np.testing.assert_allclose(float(one.impulse), rimp, rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_u0_to_zero():
     _check_orbit(vj.FreeMassDrill(u0=1e-9), SEED_Z0, 200)
     # without vibration the stack never releases: the orbit ends STUCK (absorbing)
@@ -154,6 +155,7 @@ def test_u0_to_zero():
     assert int(info.status[0]) == Status.STUCK and float(info.flight_time[0]) == 0.0
 
 
+@pytest.mark.slow
 def test_preload_near_minus_g():
     """Net downward acceleration of the oscillator 0.01 m/s²: very long hops."""
     _check_orbit(vj.FreeMassDrill(preload=-9.8), SEED_Z0, 150, n_ref=40)
@@ -194,6 +196,7 @@ def test_grazing_arrival_bisection():
         assert not bad, (dy, bad)
 
 
+@pytest.mark.slow
 def test_float32_orbit_finite_and_statistics():
     m = vj.FreeMassDrill()
     z = np.asarray(simulate(m, SEED_Z0, n=300).states)

@@ -246,8 +246,9 @@ def fd_jacobian(m, z, rel=1e-6):
     return S @ J @ np.linalg.inv(S), np.asarray(info.deflector_hits)
 
 
-@pytest.mark.parametrize("d, k, stable", [(100e-6, 1, [False, True]), (60e-6, 1, [False, False]),
-                                          (260e-6, 2, [False, True])])
+@pytest.mark.parametrize("d, k, stable", [
+    pytest.param(100e-6, 1, [False, True], marks=pytest.mark.slow), (60e-6, 1, [False, False]),
+    (260e-6, 2, [False, True])])
 def test_periodic_motion_fixed_point_and_stability(d, k, stable):
     """Period-k motions with one impact on each side (derivation in `periodic_motions`):
     the map has them as fixed points to 1e-10 (relative), with one deflector hit and a
@@ -332,6 +333,7 @@ def test_matches_scalar_reference(mi):
     assert n_ok >= 120 and n_stuck >= (5 if mi == 0 else 1), (n_ok, n_stuck)
 
 
+@pytest.mark.slow
 # ------------------------------------------------------------------------- 3. the mu -> inf limit
 def test_free_mass_limit():
     """FreeMassDrill with μ = 1e12 and preload −g(1 − δ), δ = 1e-12, started with the

@@ -30,6 +30,7 @@ def _population(model, n=2048):
     return np.concatenate(z)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mu", [200.0, 2.0])
 def test_flight_loop_is_the_general_machine(mu):
     model = vj.FreeMassDrill(mass_ratio=mu)
@@ -55,6 +56,7 @@ def test_flight_loop_is_the_general_machine(mu):
         np.testing.assert_allclose(x[fin], y[fin], rtol=1e-11, atol=1e-13, err_msg=name)
 
 
+@pytest.mark.slow
 def test_flight_loop_budget_is_the_general_machines():
     """Under a small budget the same lanes are left unfinished after the same iterations
     (the flight loop and the general pass together spend the budget lane by lane)."""

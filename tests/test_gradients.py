@@ -169,8 +169,9 @@ def _fd_check(model, z, seed=0, h=1e-6):
     return np.asarray(ad), fd, keep, st
 
 
-@pytest.mark.parametrize("name", ["seed", "carry", "rest", "hopping", "hopping_simultaneous",
-                                  "pinch", "squeeze"])
+@pytest.mark.parametrize("name", ["seed"] + [
+    pytest.param(k, marks=pytest.mark.slow)  # each case compiles its own batch shapes
+    for k in ("carry", "rest", "hopping", "hopping_simultaneous", "pinch", "squeeze")])
 def test_jvp_matches_central_differences(name):
     """Directional derivatives in state and all seven model fields at once agree with
     central differences of the root finder on every lane whose contact sequence is stable
@@ -226,6 +227,7 @@ def test_derivative_of_the_momentum_identity():
         assert np.all(rel < 1e-3), (name, np.max(rel))
 
 
+@pytest.mark.slow
 def test_reverse_mode_equals_forward_mode():
     """jax.jacrev and jax.grad (reverse mode through the custom JVP) equal jax.jacfwd."""
     model, z = _scenario("pinch")
@@ -247,6 +249,7 @@ def test_reverse_mode_equals_forward_mode():
         assert np.isfinite(a) and abs(a - b) <= 1e-8 * (abs(b) + 1e-6 * big), (f, a, b)
 
 
+@pytest.mark.slow
 def test_returned_states_have_identity_derivative():
     """BUDGET and INVALID steps return their input: derivative identity in z, zero in the
     model; integer info fields carry no tangent."""
@@ -262,6 +265,7 @@ def test_returned_states_have_identity_derivative():
     assert dinfo.status.dtype == jax.dtypes.float0
 
 
+@pytest.mark.slow
 def test_derivative_growth_near_grazing_is_inverse_square_root():
     """Approaching a grazing contact the derivative grows like d^(−1/2), d the distance to
     it. The ball leaves the tip (100 µm above the deflector, phase 0.5) at relative speed

@@ -28,8 +28,9 @@ def _lanes(model, values):
                        [jnp.asarray(values[k]) for k in MODEL_FIELDS])
 
 
-@pytest.mark.parametrize("mu, rule", [(2.0, "sequential"), (200.0, "sequential"),
-                                      (200.0, "simultaneous")])
+@pytest.mark.parametrize("mu, rule", [  # each rule compiles its own map: one by default
+    pytest.param(2.0, "sequential", marks=pytest.mark.slow),
+    pytest.param(200.0, "sequential", marks=pytest.mark.slow), (200.0, "simultaneous")])
 def test_lane_models_match_the_map_lane_by_lane(mu, rule):
     model = vj.FreeMassDrill(mass_ratio=mu, pinch_rule=rule)
     Z = _states(mu)
@@ -62,6 +63,7 @@ def test_lane_models_match_the_map_lane_by_lane(mu, rule):
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-12, err_msg=name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mu", [200.0])
 def test_equal_lanes_reproduce_the_scalar_model(mu):
     """Every lane with the scalar model's parameters: the same statuses and counts exactly,
@@ -88,6 +90,7 @@ def _assert_same(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.slow
 def test_vmap_over_states_is_the_batched_call():
     """A vmap over single states runs as one batched call (custom_vmap): bit for bit the
     batched result, nested vmaps too, and its gradients are the batched Jacobian's
@@ -121,6 +124,7 @@ def _assert_close(a, b):
                                atol=1e-9)
 
 
+@pytest.mark.slow
 def test_vmap_over_models_is_the_per_lane_call():
     """vmap over designs (a model field mapped, states mapped or shared) is batched lane by
     lane (vmap's own batching: a design's rounding must not depend on the other designs in

@@ -172,6 +172,7 @@ def test_float32_works_and_is_close(model):
     assert np.median(rel[same]) < 1e-4
 
 
+@pytest.mark.slow
 def test_budget_retry_resolves_lanes(model):
     z = jnp.asarray(_random_states(4000, seed=5))
     z_lo, i_lo = vj.impact_map(model, z, budget=2, retry=())

@@ -20,6 +20,7 @@ def _states(model, n, seed=0):
     return vj.sweep.initial_states(model, n, seed=seed)
 
 
+@pytest.mark.slow
 def test_time_averages_are_the_sums_of_an_orbit():
     # Independent path: simulate() runs the map lane by lane; sums taken here with numpy.
     model = vj.FreeMassDrill()
@@ -139,6 +140,7 @@ def test_threshold_counting_against_enumeration(first, count, r, eth):
         assert float(over) == pytest.approx(sum(x - eth for x in above), rel=1e-12, abs=1e-15)
 
 
+@pytest.mark.slow
 def test_pool_is_the_ratio_of_sums_with_a_delta_method_interval():
     model = vj.FreeMassDrill()
     acc = model.u0 * model.omega**2

@@ -173,6 +173,7 @@ def test_squeezed_ball_is_sequential_under_both_rules(rule):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_every_squeezed_ball_is_resolved_whatever_the_batch():
     """A batch of squeezed balls only (far more than the N/8 resolved per round): every
     lane resolved, and each exactly as when it is mapped alone, so that a lane's outcome
@@ -198,6 +199,7 @@ def test_every_squeezed_ball_is_resolved_whatever_the_batch():
                                       np.asarray(x))
 
 
+@pytest.mark.slow
 def test_vmap_over_designs_resolves_each_design_as_alone():
     """Under a vmap over designs the root finder's squeezed-ball rounds run (a while loop,
     each sequence with early exit) until no design has squeezed lanes left, the designs
@@ -258,6 +260,7 @@ def _chain(model, z0, n):
     return orb
 
 
+@pytest.mark.slow
 def test_tip_chatter_on_the_resting_ball_closes_to_landed():
     """Tip leaving the resting ball at 1 µm/s where A cos φ < ε + a: hops with rebound
     α1 per pinch until the chatter 2w/((1−α1)|κ_s|) would last less than T_c, then a
@@ -283,6 +286,7 @@ def test_tip_chatter_on_the_resting_ball_closes_to_landed():
     assert not bad, bad[:3]
 
 
+@pytest.mark.slow
 def test_carried_pair_chatter_closes_to_landed():
     """A carried ball reaching the deflector slowly: the pair rebounds at α2 λ, is
     carried back down, ..., until the pair's chatter lasts less than T_c: LANDED."""
@@ -348,6 +352,7 @@ def test_momentum_identity_long_orbit_simultaneous(mu):
 
 
 # --- jit and vmap ----------------------------------------------------------------------------
+@pytest.mark.slow
 def test_vmap_over_models_with_the_static_rule():
     z = jnp.asarray(_pad(_pinch_states()))
     models = [_model(mu, "simultaneous") for mu in (10.0, 200.0)]
@@ -393,6 +398,7 @@ def test_chatter_bound_closed_form_and_edges():
     assert float(pinch_chatter_bound(10.0, 1.0, 0.7, -0.5, 1e-9, 1e-9)) == math.inf  # elastic
 
 
+@pytest.mark.slow
 def test_seed_orbit_mu50_no_longer_stalls():
     """The defect: at μ = 50 the seed's orbit fell into a zero-time PINCH loop (tip at
     rest on the ball, ~1e-13 s per step) and ran to max_steps. Now the chatter closes
@@ -438,6 +444,7 @@ def _ensemble(mu, n, steps, seed=1):
     return z0, np.asarray(zs), jax.tree_util.tree_map(np.asarray, inf)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mu", [5.0, 10.0, 20.0, 50.0, 100.0])
 def test_no_zero_time_loops_and_exact_momentum_in_ensembles(mu):
     """20 orbits of the seed's kind, 2000 impacts each: no run of 100 consecutive steps

@@ -325,6 +325,7 @@ def test_stationary_nan_for_two_closed_classes():
 # --------------------------------------------------------------------------- 3. whole gradient
 
 
+@pytest.mark.slow
 def test_gradient_matches_finite_differences_of_the_mean():
     """The full pipeline's gradient (a dict theta, a ratio with a theta-dependent ``per``,
     mass leaking through the y edges) against central differences of its own mean."""

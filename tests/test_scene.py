@@ -259,6 +259,7 @@ def test_rod_strike_example(runs):
     np.testing.assert_allclose(r["early_top_force_N"], mean, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_free_mass_performance_example(runs):
     """Ensemble rates with intervals; the momentum identity of physics.md over every orbit's
     window (Σ impulses = ((1+μ)g + μF_A/M)T + [ẏ + μẋ]) to rounding."""

@@ -8,6 +8,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import pytest
 from helpers import HENON_GRID
 
 SCRIPT = textwrap.dedent(
@@ -105,6 +106,7 @@ def run(tmp_path: Path, devices: int) -> dict:
         return {k: z[k] for k in z.files}
 
 
+@pytest.mark.slow
 def test_one_and_two_devices_agree(tmp_path):
     one = run(tmp_path, 1)
     two = run(tmp_path, 2)

@@ -309,7 +309,7 @@ def test_dense_and_sorted_key_lookups_count_alike(monkeypatch):
     search in the sorted keys give the same counts, escapes and point numbers, on a
     sparse covering whose images also land in boxes outside it, outside the domain and
     (admissible part) outside the state space."""
-    import vibrojax.transfer as transfer
+    from vibrojax import transfer
 
     cover = relative_attractor(henon, HENON_GRID, 12, 32, progress=False)
     part = BoxSet(HENON_GRID, 12, cover.keys[::2])  # every other box: many images miss
@@ -331,7 +331,7 @@ def test_targets_locate_keys_in_the_collection_both_ways(monkeypatch):
     """Each image key's position (a dict as the reference): keys of the collection, the
     first and last key of the grid among them, keys not in it, escaped (-1) and
     inadmissible (-2) points; per box the inadmissible ones are counted."""
-    import vibrojax.transfer as transfer
+    from vibrojax import transfer
 
     keys = np.array([0, 3, 5, 15])
     boxes = BoxSet(UNIT, 4, keys)

@@ -151,6 +151,7 @@ def _check_against_simulate(r, i, z0):
     np.testing.assert_allclose(r.final_state[i], o.states[k + 1], rtol=1e-12, atol=1e-18)
 
 
+@pytest.mark.slow
 def test_lifetime_counter_matches_simulate_on_single_orbits():
     """One orbit at a time the ensemble's kernel and simulate evaluate the same map on a
     batch of one, so their orbits agree to the last bit over hundreds of steps (batches
@@ -206,6 +207,7 @@ def test_transient_sums_hold_the_momentum_identity(ens):
     assert rates.landing_fraction == pytest.approx((~r.censored).sum() / r.impacts.sum())
 
 
+@pytest.mark.slow
 def test_absorbed_regime_identity(ens):
     _, r = ens
     idx = np.flatnonzero(~r.censored)[:8]
@@ -225,6 +227,7 @@ def test_absorbed_regime_identity(ens):
     assert bound < 0.01 * ident  # 8 orbits × 400 hops resolve the identity to < 1 %
 
 
+@pytest.mark.slow
 def test_hop_excursions_end_at_the_first_return():
     """Single excursions (a batch of one, bit-identical to simulate, as above)."""
     phr = tr.stack_release_phase(MODEL)

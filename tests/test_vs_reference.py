@@ -10,6 +10,7 @@ next state, impulse and energy.
 import math
 
 import numpy as np
+import pytest
 from helpers import SEED_Z0, compare_to_reference
 
 import vibrojax as vj
@@ -42,6 +43,7 @@ def _random_states(n, seed):
     return np.stack([ph, x, xd, yd], -1)
 
 
+@pytest.mark.slow
 def test_long_orbit_states_match_reference():
     states = _orbit_states()
     st, bad = compare_to_reference(MODEL, states)
